@@ -1,0 +1,191 @@
+"""Assemble the seed design: LQG/LTR loop controllers, notches, the PZT estimate
+``P_m_hat`` of Fig. 3 and the RDOBs of Figs. 12-14, and form its loops and closed loop.
+
+Sign convention: the PES is the measured head position relative to the track centre,
+``pes = y_v + y_m + d_out + n``; the controllers act on ``e = -pes``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import control
+import numpy as np
+
+from design.filters import NotchSpec, notch_bank
+from design.lqg_ltr import LtrDesign
+from design.lti import freqresp, gain, series
+from design.margins import Margins, margin_grid, margins
+from design.rdob import DisturbanceObserver
+
+__all__ = ["LoopController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
+
+CLOSED_LOOP_INPUTS = ("force_disturbance_A", "output_disturbance_track", "sensor_noise_track")
+CLOSED_LOOP_OUTPUTS = ("pes_track", "pzt_displacement_track", "vcm_input_A", "pzt_input_V")
+
+
+@dataclass(frozen=True)
+class LoopController:
+    """One actuator's feedback controller from ``e`` to ``u``:
+    ``C = k * N(z) * D(z) * G_LQG(z)`` with ``D`` the desired dynamics of the DPM
+    (integrator (11) for the VCM, lag for the PZT) and ``N`` the notch bank."""
+
+    ltr: LtrDesign
+    desired: control.StateSpace
+    loop_gain: float
+    notches: tuple[NotchSpec, ...] = ()
+
+    def ss(self) -> control.StateSpace:
+        dt = self.desired.dt
+        return series(self.ltr.controller, self.desired, notch_bank(self.notches, dt), gain(self.loop_gain, dt))
+
+
+@dataclass(frozen=True)
+class DualStageDesign:
+    """A single- or dual-stage design in the decoupled structure, RDOBs optional.
+
+    Attributes
+    ----------
+    dt : float
+        PES sample time [s].
+    vcm, pzt : LoopController
+        Baseline controllers ``C_v``, ``C_m`` (``pzt`` None for single stage).
+    pm_hat : control.StateSpace or None
+        The PZT output estimate used to decouple the loops (the nominal PZT model).
+    vcm_dob, pzt_dob : DisturbanceObserver or None
+        RDOB on the VCM loop (Figs. 12-13) and on the PZT loop (Fig. 14).
+    """
+
+    dt: float
+    vcm: LoopController
+    pzt: LoopController | None = None
+    pm_hat: control.StateSpace | None = None
+    vcm_dob: DisturbanceObserver | None = None
+    pzt_dob: DisturbanceObserver | None = None
+    name: str = ""
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if (self.pzt is None) != (self.pm_hat is None):
+            raise ValueError("a dual-stage design needs both a PZT controller and P_m_hat")
+        if self.pzt is None and self.pzt_dob is not None:
+            raise ValueError("a PZT-loop RDOB needs a PZT loop")
+
+    @property
+    def dual_stage(self) -> bool:
+        return self.pzt is not None
+
+    def vcm_controller(self) -> control.StateSpace:
+        """``C_v`` or, with the VCM RDOB, ``C_v,eq`` of eq. (29) (input ``e_v``)."""
+        if "cv" not in self._cache:
+            c = self.vcm.ss()
+            self._cache["cv"] = c if self.vcm_dob is None else self.vcm_dob.equivalent_controller(c)
+        return self._cache["cv"]
+
+    def pzt_controller(self) -> control.StateSpace | None:
+        """``C_m`` or, with the PZT RDOB, ``C_m,eq`` of eq. (34)."""
+        if self.pzt is None:
+            return None
+        if "cm" not in self._cache:
+            c = self.pzt.ss()
+            self._cache["cm"] = c if self.pzt_dob is None else self.pzt_dob.equivalent_controller(c)
+        return self._cache["cm"]
+
+    def loops(
+        self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
+    ) -> tuple[control.StateSpace, control.StateSpace | None]:
+        """``L_vcm = C_v P_v`` and ``L_pzt = C_m P_m`` (RDOBs inside the controllers)."""
+        lv = series(self.vcm_controller(), vcm_plant)
+        if self.pzt is None or pzt_plant is None:
+            return lv, None
+        return lv, series(self.pzt_controller(), pzt_plant)
+
+    def responses(self, f_hz: np.ndarray) -> dict[str, np.ndarray]:
+        """Controller frequency responses on ``f_hz`` (RDOBs in closed form):
+        ``cv`` (``C_v`` or ``C_v,eq``), ``cm``, ``pm_hat``; ``cv0``, ``cm0`` without RDOBs."""
+        f = np.asarray(f_hz, float)
+        cv0 = freqresp(self.vcm.ss(), f)
+        out = {"cv0": cv0, "cv": cv0 if self.vcm_dob is None else self.vcm_dob.equivalent_response(cv0, f, self.dt)}
+        if self.dual_stage:
+            cm0 = freqresp(self.pzt.ss(), f)
+            out["cm0"] = cm0
+            out["cm"] = cm0 if self.pzt_dob is None else self.pzt_dob.equivalent_response(cm0, f, self.dt)
+            out["pm_hat"] = freqresp(self.pm_hat, f)
+        return out
+
+    def loop_functions(
+        self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
+    ) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray] | None]:
+        """``f -> L_vcm(f)`` and ``f -> L_pzt(f)``, RDOBs evaluated in closed form."""
+
+        def lv(f: np.ndarray) -> np.ndarray:
+            return self.responses(f)["cv"] * freqresp(vcm_plant, f)
+
+        if not self.dual_stage or pzt_plant is None:
+            return lv, None
+
+        def lm(f: np.ndarray) -> np.ndarray:
+            return self.responses(f)["cm"] * freqresp(pzt_plant, f)
+
+        return lv, lm
+
+    def margin_grid_hz(self, *plants: control.StateSpace | None) -> np.ndarray:
+        """A crossover-search grid resolving the plants' resonances, the controllers'
+        poles and the RDOB combs."""
+        poles = [np.linalg.eigvals(np.asarray(p.A, float)) for p in plants if p is not None and p.nstates]
+        for c in (self.vcm.ss(), None if self.pzt is None else self.pzt.ss()):
+            if c is not None and c.nstates:
+                poles.append(np.linalg.eigvals(np.asarray(c.A, float)))
+        parts = [margin_grid(self.dt, poles=np.concatenate(poles) if poles else None)]
+        for dob in (self.vcm_dob, self.pzt_dob):
+            if dob is not None:
+                parts.append(dob.grid_hz(self.dt))
+        return np.unique(np.concatenate(parts))
+
+    def margins(
+        self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
+    ) -> tuple[Margins, Margins | None]:
+        """Margins of ``L_vcm`` and ``L_pzt`` (Table 2's measurement, RDOBs included)."""
+        grid = self.margin_grid_hz(vcm_plant, pzt_plant)
+        lv, lm = self.loop_functions(vcm_plant, pzt_plant)
+        mv = margins(lv, dt=self.dt, grid_hz=grid)
+        return mv, (None if lm is None else margins(lm, dt=self.dt, grid_hz=grid))
+
+    def closed_loop(
+        self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
+    ) -> control.StateSpace:
+        """The linear closed loop (saturation left out), CONTRACT's ``closed_loops.npz``.
+
+        Inputs: force disturbance at the VCM input [A], output disturbance [track],
+        sensor noise [track]. Outputs: PES [track], PZT displacement [track], VCM input
+        [A], PZT input [V] (the last rows zero for single stage).
+        """
+        dt = self.dt
+        pv = control.ss(vcm_plant, inputs="uv_tot", outputs="yv")
+        cv = control.ss(self.vcm_controller(), inputs="ev", outputs="uv")
+        blocks = [pv, cv]
+        sum_u = control.summing_junction(["uv", "df"], "uv_tot", dt=dt)
+        if self.dual_stage:
+            pm = control.ss(pzt_plant, inputs="um", outputs="ym")
+            cm = control.ss(self.pzt_controller(), inputs="e", outputs="um")
+            ph = control.ss(self.pm_hat, inputs="um", outputs="ym_hat")
+            sum_y = control.summing_junction(["yv", "ym", "do", "n"], "pes", dt=dt)
+            sum_ev = control.summing_junction(["-pes", "ym_hat"], "ev", dt=dt)
+            neg = control.summing_junction(["-pes"], "e", dt=dt)
+            blocks += [pm, cm, ph, sum_y, sum_ev, neg, sum_u]
+            outputs = ["pes", "ym", "uv", "um"]
+        else:
+            sum_y = control.summing_junction(["yv", "do", "n"], "pes", dt=dt)
+            sum_ev = control.summing_junction(["-pes"], "ev", dt=dt)
+            blocks += [sum_y, sum_ev, sum_u]
+            outputs = ["pes", "uv"]
+        cl = control.interconnect(blocks, inputs=["df", "do", "n"], outputs=outputs, check_unused=False)
+        A, B, C, D = (np.asarray(m, float) for m in (cl.A, cl.B, cl.C, cl.D))
+        if not self.dual_stage:
+            # rows: pes, (pzt displacement = 0), uv, (pzt input = 0)
+            z = np.zeros((1, A.shape[0]))
+            zd = np.zeros((1, 3))
+            C = np.vstack([C[0:1], z, C[1:2], z])
+            D = np.vstack([D[0:1], zd, D[1:2], zd])
+        return control.ss(A, B, C, D, dt)

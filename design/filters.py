@@ -1,0 +1,214 @@
+"""Filters of the seed design: integrator, lag compensator, notches, and the zero-phase
+filters of the enhanced RDOB (eq. (37), (38)).
+
+A *zero-phase* filter ``q(z, z^-1)`` is stored as a causal part and an anti-causal FIR
+part, ``q = q_causal(z^-1) * sum_i a_i z^i``; its ``advance`` (the largest power of
+``z``) is the number of forward steps it must borrow from the ``z^-N`` delay of the
+RDOB to be implemented causally (report, below eq. (37)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import comb
+from typing import Literal
+
+import control
+import numpy as np
+import scipy.signal as sig
+
+__all__ = [
+    "integrator",
+    "lag_compensator",
+    "notch",
+    "NotchSpec",
+    "notch_bank",
+    "ZeroPhaseFilter",
+    "zero_phase_lowpass",
+    "butterworth_bandpass",
+    "zero_phase_bandpass",
+    "zero_phase_product",
+]
+
+
+def integrator(dt: float) -> control.StateSpace:
+    """Desired VCM controller dynamics, eq. (11): ``u_v = T z / (z - 1) u``.
+
+    Realised as ``x+ = x + u``, ``u_v = T x + T u``.
+    """
+    return control.ss([[1.0]], [[1.0]], [[dt]], [[dt]], dt)
+
+
+def lag_compensator(
+    f_zero_hz: float,
+    f_pole_hz: float,
+    dt: float,
+    *,
+    method: Literal["zoh", "tustin"] = "zoh",
+) -> control.StateSpace:
+    """Lag ``(1 + s/w_z) / (1 + s/w_p)`` with ``f_pole < f_zero`` (unit static gain).
+
+    The PZT loop's desired controller dynamics (report section 3.3); the corner
+    frequencies are the report's tuning knobs, not printed. ``method`` is the
+    discretisation (MATLAB's ``c2d`` default is ZOH).
+    """
+    if not 0 < f_pole_hz < f_zero_hz:
+        raise ValueError(
+            f"a lag compensator needs 0 < f_pole < f_zero, got f_pole={f_pole_hz}, f_zero={f_zero_hz}"
+        )
+    wz, wp = 2 * np.pi * f_zero_hz, 2 * np.pi * f_pole_hz
+    cont = control.tf([1 / wz, 1.0], [1 / wp, 1.0])
+    disc = control.c2d(cont, dt, method="zoh" if method == "zoh" else "tustin")
+    return control.tf2ss(disc)
+
+
+@dataclass(frozen=True)
+class NotchSpec:
+    """A second-order notch ``(s^2 + 2 zeta_z w s + w^2) / (s^2 + 2 zeta_p w s + w^2)``.
+
+    ``zeta_zero < zeta_pole`` gives a notch of depth ``zeta_zero / zeta_pole`` at ``w``.
+    """
+
+    freq_hz: float
+    zeta_zero: float
+    zeta_pole: float
+
+    def __post_init__(self) -> None:
+        if not self.freq_hz > 0:
+            raise ValueError(f"notch frequency must be > 0 Hz, got {self.freq_hz}")
+        if not (0 <= self.zeta_zero and self.zeta_pole > 0):
+            raise ValueError(f"notch dampings must be zeta_zero >= 0, zeta_pole > 0, got {self}")
+
+    @property
+    def depth_db(self) -> float:
+        return float(20 * np.log10(max(self.zeta_zero, 1e-300) / self.zeta_pole))
+
+
+def notch(spec: NotchSpec, dt: float) -> control.StateSpace:
+    """Tustin discretisation of a notch, prewarped at its centre frequency.
+
+    Above Nyquist the centre is aliased; a notch must lie below ``1/(2 dt)``.
+    """
+    if spec.freq_hz >= 0.5 / dt:
+        raise ValueError(f"notch at {spec.freq_hz} Hz is not below Nyquist {0.5 / dt:.1f} Hz")
+    w = 2 * np.pi * spec.freq_hz
+    c = w / np.tan(w * dt / 2)  # s = c (z - 1)/(z + 1)
+    def quad(zeta: float) -> np.ndarray:
+        # (s^2 + 2 zeta w s + w^2) with s = c (z-1)/(z+1), times (z+1)^2
+        return np.array(
+            [c * c + 2 * zeta * w * c + w * w, 2 * (w * w - c * c), c * c - 2 * zeta * w * c + w * w]
+        )
+    num, den = quad(spec.zeta_zero), quad(spec.zeta_pole)
+    return control.tf2ss(control.tf(num / den[0], den / den[0], dt))
+
+
+def notch_bank(specs: tuple[NotchSpec, ...], dt: float) -> control.StateSpace:
+    """Cascade of notches (identity when ``specs`` is empty)."""
+    out = control.ss([], [], [], [[1.0]], dt)
+    for s in specs:
+        out = control.series(out, notch(s, dt))
+    return out
+
+
+@dataclass(frozen=True)
+class ZeroPhaseFilter:
+    """A non-causal filter ``q = [b(z^-1)/a(z^-1)] * sum_{i=0}^{advance} fir[i] z^{advance - i}``.
+
+    ``fir`` holds the anti-causal FIR read as a causal FIR delayed by ``advance``
+    samples, so ``z^-advance q`` is causal with numerator ``conv(b, fir)``.
+
+    Attributes
+    ----------
+    b, a : ndarray
+        Causal IIR part in powers of ``z^-1`` (``a[0] = 1``).
+    fir : ndarray, shape (advance + 1,)
+        FIR taps in powers of ``z^-1`` of ``z^-advance q_anticausal``.
+    advance : int
+        Forward steps to borrow from the RDOB delay.
+    truncation_error : float
+        Bound on ``max_w |q_exact - q|`` from truncating an IIR anti-causal part.
+    """
+
+    b: np.ndarray
+    a: np.ndarray
+    fir: np.ndarray
+    advance: int
+    truncation_error: float = 0.0
+    label: str = ""
+
+    def response(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
+        """``q(e^{jw}, e^{-jw})`` (complex; real for an exactly zero-phase filter)."""
+        w = 2 * np.pi * np.asarray(f_hz, float) * dt
+        _, hc = sig.freqz(self.b, self.a, worN=w)
+        _, hf = sig.freqz(self.fir, [1.0], worN=w)
+        return hc * hf * np.exp(1j * w * self.advance)
+
+    def delayed_causal(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(num, den)`` of the causal filter ``z^-advance q`` in powers of ``z^-1``."""
+        return np.convolve(self.b, self.fir), np.asarray(self.a, float)
+
+
+def zero_phase_lowpass(n0: int) -> ZeroPhaseFilter:
+    """Eq. (37): ``q0 = (1 + z^-1)^n0 (1 + z)^n0 / 4^n0``, an FIR with ``2 n0 + 1`` taps.
+
+    Its response is ``cos(w/2)^(2 n0)``, real and non-negative; ``n0 = 0`` is 1.
+    """
+    if n0 < 0:
+        raise ValueError(f"n0 must be >= 0, got {n0}")
+    taps = np.array([comb(2 * n0, i) for i in range(2 * n0 + 1)], float) / 4.0**n0
+    return ZeroPhaseFilter(np.array([1.0]), np.array([1.0]), taps, n0, 0.0, f"q0(n0={n0})")
+
+
+def butterworth_bandpass(
+    order: int, f_low_hz: float, f_high_hz: float, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``bp(z^-1)``: a digital Butterworth band-pass (scipy's ``butter``).
+
+    ``order`` is the prototype order, so the filter has ``2 order`` poles; the seed's
+    2nd-order 720-3600 Hz design at 26.4 kHz gives its printed ``bp_sim``.
+    """
+    nyq = 0.5 / dt
+    if not 0 < f_low_hz < f_high_hz < nyq:
+        raise ValueError(
+            f"band edges must satisfy 0 < low < high < Nyquist ({nyq:.1f} Hz), "
+            f"got low={f_low_hz}, high={f_high_hz}"
+        )
+    b, a = sig.butter(order, [f_low_hz, f_high_hz], btype="bandpass", fs=1.0 / dt)
+    return b, a
+
+
+def zero_phase_bandpass(
+    order: int, f_low_hz: float, f_high_hz: float, dt: float, *, max_advance: int, tol: float = 1e-9
+) -> ZeroPhaseFilter:
+    """Eq. (38): ``bp(z, z^-1) = bp(z) bp(z^-1)``, with the anti-causal ``bp(z)``
+    truncated to an FIR that fits in ``max_advance`` borrowed steps.
+
+    The FIR is the impulse response of ``bp(z^-1)`` reversed in time; it is cut at the
+    first length whose discarded tail has l1-norm below ``tol`` (which bounds the
+    response error), or at ``max_advance + 1`` taps if that comes first.
+    """
+    b, a = butterworth_bandpass(order, f_low_hz, f_high_hz, dt)
+    n_max = max_advance + 1
+    n_long = max(4 * n_max, 4096)
+    imp = np.zeros(n_long)
+    imp[0] = 1.0
+    h = sig.lfilter(b, a, imp)
+    tail = np.cumsum(np.abs(h[::-1]))[::-1]  # tail[i] = sum_{k>=i} |h_k|
+    below = np.nonzero(tail < tol)[0]
+    n = int(min(below[0] if below.size else n_long, n_max))
+    err = float(tail[n]) if n < n_long else 0.0
+    fir = h[:n][::-1].copy()  # z^-(n-1) * sum_k h_k z^k
+    return ZeroPhaseFilter(b, a, fir, n - 1, err, f"bp({f_low_hz:g}-{f_high_hz:g} Hz)")
+
+
+def zero_phase_product(*filters: ZeroPhaseFilter) -> ZeroPhaseFilter:
+    """Product of zero-phase filters (the RDOB's ``q0 * bp``)."""
+    b, a, fir = np.array([1.0]), np.array([1.0]), np.array([1.0])
+    adv, err = 0, 0.0
+    for q in filters:
+        b, a = np.convolve(b, q.b), np.convolve(a, q.a)
+        fir = np.convolve(fir, q.fir)
+        adv += q.advance
+        err += q.truncation_error
+    return ZeroPhaseFilter(b, a, fir, adv, err, " * ".join(q.label for q in filters))
+

@@ -1,0 +1,113 @@
+"""Discrete-time LTI building blocks on top of python-control.
+
+python-control's :class:`control.StateSpace` is the currency of the package; this
+module adds what the servo work needs and the library does not do well enough:
+a batched, state-space frequency response that stays accurate for lightly damped,
+high-order loops (no polynomial transfer functions), and a pure delay realised as a
+shift register.
+"""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "as_ss",
+    "freqresp",
+    "unit_delay",
+    "pure_delay",
+    "gain",
+    "series",
+    "dc_gain",
+    "spectral_radius",
+]
+
+def as_ss(sys: control.StateSpace | control.TransferFunction | float, dt: float) -> control.StateSpace:
+    """Return ``sys`` as a discrete :class:`control.StateSpace` with sample time ``dt``.
+
+    A scalar becomes a static gain. A transfer function is converted once; callers
+    should build high-order systems in state space from the start.
+    """
+    if np.isscalar(sys):
+        return control.ss([], [], [], [[float(sys)]], dt)
+    if isinstance(sys, control.TransferFunction):
+        sys = control.tf2ss(sys)
+    if sys.dt != dt:
+        raise ValueError(f"sample time mismatch: system has dt={sys.dt}, expected {dt}")
+    return sys
+
+
+def freqresp(sys: control.StateSpace, f_hz: ArrayLike) -> NDArray[np.complex128]:
+    """Frequency response ``C (zI - A)^-1 B + D`` at ``z = exp(j 2 pi f T)``.
+
+    Parameters
+    ----------
+    sys : control.StateSpace
+        Discrete system with ``sys.dt = T`` [s]. SISO or MIMO.
+    f_hz : array_like, shape (n_f,)
+        Frequencies [Hz].
+
+    Returns
+    -------
+    H : ndarray, shape (n_f,) for SISO, (n_f, n_y, n_u) otherwise
+        Complex response, evaluated in state space by python-control (SLICOT's
+        Hessenberg-based ``TB05AD``), never through transfer-function polynomials, so
+        lightly damped resonances of high-order loops keep their accuracy.
+    """
+    f = np.atleast_1d(np.asarray(f_hz, dtype=float))
+    ny, nu = np.shape(sys.D)
+    if sys.nstates == 0:
+        out = np.broadcast_to(np.asarray(sys.D, complex), (f.size, ny, nu)).copy()
+    else:
+        z = np.exp(2j * np.pi * f * sys.dt)
+        out = np.moveaxis(np.asarray(sys(z, squeeze=False, warn_infinite=False)), -1, 0)
+    if ny == 1 and nu == 1:
+        return out[:, 0, 0]
+    return out
+
+
+def unit_delay(dt: float) -> control.StateSpace:
+    """``z^-1`` as a one-state system."""
+    return control.ss([[0.0]], [[1.0]], [[1.0]], [[0.0]], dt)
+
+
+def pure_delay(n: int, dt: float) -> control.StateSpace:
+    """``z^-n`` as an ``n``-state shift register (``n = 0`` gives the identity)."""
+    if n < 0:
+        raise ValueError(f"delay must be >= 0 samples, got {n}")
+    if n == 0:
+        return gain(1.0, dt)
+    A = np.eye(n, k=-1)
+    B = np.zeros((n, 1))
+    B[0, 0] = 1.0
+    C = np.zeros((1, n))
+    C[0, -1] = 1.0
+    return control.ss(A, B, C, [[0.0]], dt)
+
+
+def gain(k: float, dt: float) -> control.StateSpace:
+    """A static gain ``k`` as a zero-state system."""
+    return control.ss(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[float(k)]], dt)
+
+
+def series(*systems: control.StateSpace) -> control.StateSpace:
+    """Cascade ``systems[0]`` first, then ``systems[1]``, ...; returns the product."""
+    out = systems[0]
+    for s in systems[1:]:
+        out = control.series(out, s)
+    return out
+
+
+def dc_gain(sys: control.StateSpace) -> float:
+    """Static gain at ``z = 1`` of a SISO system without poles at 1."""
+    return float(np.real(freqresp(sys, [0.0])[0]))
+
+
+def spectral_radius(A: ArrayLike) -> float:
+    """Largest eigenvalue modulus of ``A`` (0 for an empty matrix)."""
+    A = np.asarray(A, dtype=float)
+    if A.size == 0:
+        return 0.0
+    return float(np.max(np.abs(np.linalg.eigvals(A))))

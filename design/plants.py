@@ -1,0 +1,284 @@
+"""Plant models: the full modal VCM and PZT models, their nominal design models, and
+the NSS benchmark's plant variation set.
+
+Seed report eq. (1)-(6), Table 1; benchmark facts in ``hdd_benchmark.md``.
+Units: position in tracks, VCM input in amperes, PZT input in volts, time in seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from itertools import product
+from typing import Literal
+
+import control
+import numpy as np
+import scipy.linalg as sla
+
+__all__ = [
+    "Mode",
+    "ModalPlant",
+    "PlantCase",
+    "continuous_ss",
+    "discretize",
+    "nominal_vcm",
+    "nominal_pzt",
+    "benchmark_v2_cases",
+    "rpm_sample_time",
+]
+
+ModeNumerator = Literal["g_wn2", "k_g", "k_g_wn2"]
+"""How a mode's numerator is formed from its gain ``g``, the plant gain ``K`` and ``wn``.
+
+``"g_wn2"``
+    ``g wn^2`` — eq. (1) and (2) as printed: each mode has static gain ``g``
+    [track/A or track/V] whatever ``K`` is.
+``"k_g"``
+    ``K g`` — the NSS benchmark's form ``Kp g_i / (s^2 + 2 zeta wn s + wn^2)``.
+``"k_g_wn2"``
+    ``K g wn^2`` — mode gains relative to the static gain: ``K (1 + sum g_i wn^2/(...))``.
+"""
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One mechanical resonance: frequency [Hz], damping ratio [-], gain [-]."""
+
+    freq_hz: float
+    damping: float
+    gain: float
+
+    def __post_init__(self) -> None:
+        if not self.freq_hz > 0:
+            raise ValueError(f"mode frequency must be > 0 Hz, got {self.freq_hz}")
+        if not self.damping >= 0:
+            raise ValueError(f"mode damping must be >= 0, got {self.damping}")
+
+
+@dataclass(frozen=True)
+class ModalPlant:
+    """A continuous plant ``G(s) = rigid(s) + sum_i n_i / (s^2 + 2 zeta_i w_i s + w_i^2)``.
+
+    Attributes
+    ----------
+    rigid : {"double_integrator", "static"}
+        ``K / s^2`` (the VCM, eq. (1)) or the feedthrough ``K`` (the PZT, eq. (2)).
+    gain : float
+        ``K``: ``K_V = k_y k_v`` [track/(s^2 A)] for the VCM, ``K_p`` [track/V] for the PZT.
+    modes : tuple of Mode
+        Resonances, Table 1.
+    mode_numerator : ModeNumerator
+        Convention for ``n_i``; see :data:`ModeNumerator`.
+    input_delay_s : float
+        Pure input delay [s] (computation and hold); discretised exactly.
+    loop_gain : float
+        Multiplier on the whole plant (the benchmark's loop-gain variation).
+    """
+
+    rigid: Literal["double_integrator", "static"]
+    gain: float
+    modes: tuple[Mode, ...] = ()
+    mode_numerator: ModeNumerator = "g_wn2"
+    input_delay_s: float = 0.0
+    loop_gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.input_delay_s < 0:
+            raise ValueError(f"input delay must be >= 0 s, got {self.input_delay_s}")
+
+    def mode_numerators(self) -> np.ndarray:
+        """``n_i`` of every mode, shape (n_modes,)."""
+        w2 = np.array([(2 * np.pi * m.freq_hz) ** 2 for m in self.modes])
+        g = np.array([m.gain for m in self.modes])
+        if self.mode_numerator == "g_wn2":
+            return g * w2
+        if self.mode_numerator == "k_g":
+            return self.gain * g
+        return self.gain * g * w2
+
+    def response_s(self, f_hz: np.ndarray) -> np.ndarray:
+        """Continuous frequency response ``G(j 2 pi f)`` (input delay included)."""
+        s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+        rigid = self.gain / s**2 if self.rigid == "double_integrator" else self.gain + 0 * s
+        out = rigid
+        for m, n in zip(self.modes, self.mode_numerators()):
+            w = 2 * np.pi * m.freq_hz
+            out = out + n / (s**2 + 2 * m.damping * w * s + w**2)
+        return self.loop_gain * out * np.exp(-s * self.input_delay_s)
+
+    def with_modes(self, modes: tuple[Mode, ...]) -> "ModalPlant":
+        return replace(self, modes=tuple(modes))
+
+
+@dataclass(frozen=True)
+class PlantCase:
+    """One member of a plant set: a label and the VCM and PZT plants it uses."""
+
+    label: str
+    vcm: ModalPlant
+    pzt: ModalPlant | None = None
+    meta: dict = field(default_factory=dict, compare=False)
+
+
+def rpm_sample_time(rpm: float, sectors: int) -> float:
+    """PES sample time ``60 / (rpm * sectors)`` [s]."""
+    return 60.0 / (rpm * sectors)
+
+
+def continuous_ss(plant: ModalPlant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous state-space realisation ``(A, B, C, D)`` without the input delay.
+
+    Modes use the scaled coordinates ``(x, x'/w)`` so that the state matrix stays
+    well conditioned when frequencies span 90 Hz to 16 kHz.
+    """
+    blocks_A, blocks_B, blocks_C = [], [], []
+    D = 0.0
+    k = plant.loop_gain
+    if plant.rigid == "double_integrator":
+        blocks_A.append(np.array([[0.0, 1.0], [0.0, 0.0]]))
+        blocks_B.append(np.array([[0.0], [k * plant.gain]]))
+        blocks_C.append(np.array([[1.0, 0.0]]))
+    else:
+        D = k * plant.gain
+    for m, n in zip(plant.modes, plant.mode_numerators()):
+        w = 2 * np.pi * m.freq_hz
+        blocks_A.append(np.array([[0.0, w], [-w, -2 * m.damping * w]]))
+        blocks_B.append(np.array([[0.0], [k * n / w]]))
+        blocks_C.append(np.array([[1.0, 0.0]]))
+    if not blocks_A:
+        return np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.array([[D]])
+    return (
+        sla.block_diag(*blocks_A),
+        np.vstack(blocks_B),
+        np.hstack(blocks_C),
+        np.array([[D]]),
+    )
+
+
+def _zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(e^{At}, int_0^t e^{As} ds B)`` by one matrix exponential (Van Loan)."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A * t
+    M[:n, n:] = B * t
+    E = sla.expm(M)
+    return E[:n, :n], E[:n, n:]
+
+
+def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
+    """Exact zero-order-hold discretisation at ``dt`` [s], input delay included.
+
+    A delay ``tau = d dt + theta`` (``0 <= theta < dt``) gives
+    ``x+ = Phi x + Gamma_0 u(k-d) + Gamma_1 u(k-d-1)`` with
+    ``Gamma_0 = int_0^{dt-theta} e^{As} ds B`` and
+    ``Gamma_1 = e^{A(dt-theta)} int_0^{theta} e^{As} ds B``; the past inputs become
+    states (a fractional-delay ZOH, Franklin-Powell-Workman ch. 4).
+    """
+    if not dt > 0:
+        raise ValueError(f"sample time must be > 0 s, got {dt}")
+    A, B, C, D = continuous_ss(plant)
+    n = A.shape[0]
+    whole, frac = divmod(plant.input_delay_s, dt)
+    d = int(round(whole))
+    theta = float(frac)
+    if np.isclose(theta, dt):
+        d, theta = d + 1, 0.0
+    Phi, Gam = _zoh_integrals(A, B, dt)
+    if theta == 0.0:
+        sys = control.ss(Phi, Gam, C, D, dt) if n else control.ss([], [], [], D, dt)
+        if d == 0:
+            return sys
+        return control.series(_shift(d, dt), sys)
+    Phi_a, Gam0 = _zoh_integrals(A, B, dt - theta)
+    _, Gam_t = _zoh_integrals(A, B, theta)
+    Gam1 = Phi_a @ Gam_t
+    # At a sampling instant the delayed held input is u(k-1), so the feedthrough of the
+    # PZT's static gain reads the stored past input: y(k) = C x(k) + D u(k-1), exactly.
+    Aa = np.zeros((n + 1, n + 1))
+    Aa[:n, :n] = Phi
+    Aa[:n, n:] = Gam1
+    Ba = np.vstack([Gam0, [[1.0]]])
+    Ca = np.hstack([C, D])
+    Da = np.zeros_like(D)
+    sys = control.ss(Aa, Ba, Ca, Da, dt)
+    if d == 0:
+        return sys
+    return control.series(_shift(d, dt), sys)
+
+
+def _shift(d: int, dt: float) -> control.StateSpace:
+    A = np.eye(d, k=-1)
+    B = np.zeros((d, 1))
+    B[0, 0] = 1.0
+    C = np.zeros((1, d))
+    C[0, -1] = 1.0
+    return control.ss(A, B, C, [[0.0]], dt)
+
+
+def nominal_vcm(
+    kv: float, ky: float, dt: float, *, b_convention: Literal["as_printed", "zoh"] = "as_printed"
+) -> control.StateSpace:
+    """Nominal VCM design model, eq. (3)-(4): position and velocity in tracks.
+
+    ``A = [[1, T], [0, 1]]``; eq. (4) prints ``B = [T^2 k_y k_v, T k_y k_v]^T``
+    (``b_convention="as_printed"``); the exact ZOH of ``k_y k_v / s^2`` has ``T^2/2``
+    in the first entry (``"zoh"``). ``C = [1, 0]`` (eq. (6)).
+    """
+    k = kv * ky
+    b1 = dt**2 * k if b_convention == "as_printed" else 0.5 * dt**2 * k
+    return control.ss([[1.0, dt], [0.0, 1.0]], [[b1], [dt * k]], [[1.0, 0.0]], [[0.0]], dt)
+
+
+def nominal_pzt(km: float, dt: float) -> control.StateSpace:
+    """Nominal PZT design model, eq. (5): ``x_m(k+1) = 0 x_m(k) + K_m u_m``, ``y = x_m``."""
+    return control.ss([[0.0]], [[km]], [[1.0]], [[0.0]], dt)
+
+
+# NSS benchmark Ver.2, modes 3-7 (the seed's Table 1 VCM modes), as percent changes.
+_V2_DFN = ((0, 0, 0, 0, 0), (2.5, 0.5, 0.5, 0.5, 0.5), (-5, -2, -2, -2, -2))
+_V2_DZETA = ((0, 0, 0, 0, 0), (0, 0, -50, -50, -50), (0, 0, 100, 100, 100))
+_V2_DGAIN = ((0, 0, 0, 0, 0), (20, -200, 0, 0, 0))
+
+
+def benchmark_v2_cases(
+    vcm: ModalPlant,
+    pzt: ModalPlant | None,
+    *,
+    loop_gains: tuple[float, ...] = (1.0, 1.1, 0.9),
+    variations: Literal["ver2", "nominal"] = "ver2",
+) -> list[PlantCase]:
+    """The benchmark's plant set mapped onto the seed's five VCM modes.
+
+    Ver.2 combines three frequency sets, three damping sets and two gain sets into
+    18 plants (benchmark index table: frequency outermost, gain innermost), each at
+    every loop gain; the first case is the nominal plant at loop gain 1. The loop
+    gain multiplies both actuators (a PES-gain variation). The PZT is not part of the
+    benchmark and keeps its nominal modes.
+    """
+    if len(vcm.modes) != 5 and variations == "ver2":
+        raise ValueError(
+            f"the Ver.2 variation set is defined for the seed's 5 VCM modes, got {len(vcm.modes)}"
+        )
+    rows = list(product(range(3), range(3), range(2))) if variations == "ver2" else [(0, 0, 0)]
+    cases = []
+    for lg in loop_gains:
+        for idx, (i, j, k) in enumerate(rows, start=1):
+            modes = tuple(
+                Mode(
+                    m.freq_hz * (1 + _V2_DFN[i][n] / 100),
+                    m.damping * (1 + _V2_DZETA[j][n] / 100),
+                    m.gain * (1 + _V2_DGAIN[k][n] / 100),
+                )
+                for n, m in enumerate(vcm.modes)
+            )
+            v = replace(vcm, modes=modes, loop_gain=vcm.loop_gain * lg)
+            p = None if pzt is None else replace(pzt, loop_gain=pzt.loop_gain * lg)
+            cases.append(
+                PlantCase(
+                    label=f"model{idx:02d}_gain{lg:.2f}",
+                    vcm=v,
+                    pzt=p,
+                    meta={"model": idx, "loop_gain": lg, "index": (i + 1, j + 1, k + 1)},
+                )
+            )
+    return cases

@@ -1,0 +1,164 @@
+"""From a validated problem to design objects: plants, controllers, RDOBs, candidates.
+
+The design layer knows nothing about problem files; this module is the only place
+where schema fields meet design functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import control
+
+from design.dualstage import DualStageDesign, LoopController
+from design.errors import DesignError
+from design.filters import (
+    NotchSpec,
+    integrator,
+    lag_compensator,
+    zero_phase_bandpass,
+    zero_phase_lowpass,
+    zero_phase_product,
+)
+from design.lqg_ltr import design_plant_model, lqg_ltr
+from design.plants import ModalPlant, Mode, PlantCase, benchmark_v2_cases, nominal_pzt, nominal_vcm
+from design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
+from dualservo.problem import Problem, ProblemError, RdobSpec
+
+__all__ = ["Built", "build"]
+
+
+@dataclass(frozen=True)
+class Built:
+    """Everything a problem defines, built once."""
+
+    problem: Problem
+    dt: float
+    vcm_plant: ModalPlant
+    pzt_plant: ModalPlant | None
+    vcm_nominal: control.StateSpace
+    pzt_nominal: control.StateSpace | None
+    vcm_controller: LoopController
+    pzt_controller: LoopController | None
+    vcm_dob: DisturbanceObserver | None
+    pzt_dob: DisturbanceObserver | None
+    candidates: dict[str, DualStageDesign]
+    cases: tuple[PlantCase, ...]
+
+    @property
+    def baseline_name(self) -> str:
+        return next(c.name for c in self.problem.candidates if c.role == "baseline")
+
+
+def _modes(specs) -> tuple[Mode, ...]:
+    return tuple(Mode(m.freq_hz, m.damping, m.gain) for m in specs)
+
+
+def _notches(specs) -> tuple[NotchSpec, ...]:
+    return tuple(NotchSpec(n.freq_hz, n.zeta_zero, n.zeta_pole) for n in specs)
+
+
+def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float, key: str) -> DisturbanceObserver:
+    N = spec.period_samples or sectors
+    try:
+        q0 = zero_phase_lowpass(spec.n0)
+        q = q0
+        m = relative_degree(nominal)
+        if spec.band_hz is not None:
+            bp = zero_phase_bandpass(
+                spec.band_order,
+                spec.band_hz[0],
+                spec.band_hz[1],
+                dt,
+                max_advance=N - m - spec.n0,
+                tol=spec.band_tail_tolerance,
+            )
+            q = zero_phase_product(q0, bp)
+        return DisturbanceObserver.for_nominal(nominal, rdob_q_filter(spec.alpha, N, m, q=q))
+    except (DesignError, ValueError) as exc:
+        raise ProblemError("", [(key, str(exc))]) from None
+
+
+def build(problem: Problem, path: str = "<problem>") -> Built:
+    """Build plants, baseline controllers, RDOBs, candidates and the plant set.
+
+    Raises
+    ------
+    ProblemError
+        For data on which a design step fails (the LTR conditions, an unstable
+        nominal inverse, a Q filter that cannot borrow enough delay), keyed to the
+        problem section that caused it.
+    """
+    try:
+        return _build(problem)
+    except ProblemError as exc:
+        raise ProblemError(path, exc.errors) from None
+
+
+def _build(problem: Problem) -> Built:
+    dt = problem.timing.dt
+    pv = problem.plant.vcm
+    vcm_plant = ModalPlant(
+        "double_integrator",
+        pv.kv_m_per_s2_per_A * pv.ky_track_per_m,
+        _modes(pv.modes),
+        pv.mode_numerator,
+        pv.input_delay_s,
+    )
+    pzt_plant = None
+    if problem.plant.pzt is not None:
+        pp = problem.plant.pzt
+        pzt_plant = ModalPlant("static", pp.kp_track_per_V, _modes(pp.modes), pp.mode_numerator, pp.input_delay_s)
+
+    dv = problem.design.vcm
+    vcm_nominal = nominal_vcm(pv.kv_m_per_s2_per_A, pv.ky_track_per_m, dt, b_convention=dv.nominal_b)
+    try:
+        desired = integrator(dt)
+        ltr = lqg_ltr(
+            design_plant_model(vcm_nominal, desired), mu=dv.ltr.mu, R=dv.ltr.control_weight, form=dv.ltr.form
+        )
+        vcm_controller = LoopController(ltr, desired, dv.gain, _notches(dv.notches))
+    except (DesignError, ValueError) as exc:
+        raise ProblemError("", [("design.vcm", str(exc))]) from None
+
+    pzt_nominal = pzt_controller = None
+    if problem.design.pzt is not None:
+        dm = problem.design.pzt
+        pzt_nominal = nominal_pzt(dm.km_track_per_V, dt)
+        try:
+            lag = lag_compensator(dm.lag_zero_hz, dm.lag_pole_hz, dt, method=dm.lag_discretization)
+            ltr_m = lqg_ltr(
+                design_plant_model(pzt_nominal, lag), mu=dm.ltr.mu, R=dm.ltr.control_weight, form=dm.ltr.form
+            )
+            pzt_controller = LoopController(ltr_m, lag, dm.gain, _notches(dm.notches))
+        except (DesignError, ValueError) as exc:
+            raise ProblemError("", [("design.pzt", str(exc))]) from None
+
+    sectors = problem.timing.sectors
+    vcm_dob = None
+    if problem.design.vcm_rdob is not None:
+        vcm_dob = _rdob(problem.design.vcm_rdob, vcm_nominal, sectors, dt, "design.vcm_rdob")
+    pzt_dob = None
+    if problem.design.pzt_rdob is not None:
+        if pzt_nominal is None:
+            raise ProblemError("", [("design.pzt_rdob", "needs a [design.pzt] section")])
+        pzt_dob = _rdob(problem.design.pzt_rdob, pzt_nominal, sectors, dt, "design.pzt_rdob")
+
+    candidates = {}
+    for c in problem.candidates:
+        dual = c.stages == "dual"
+        candidates[c.name] = DualStageDesign(
+            dt,
+            vcm_controller,
+            pzt_controller if dual else None,
+            pzt_nominal if dual else None,
+            vcm_dob if c.vcm_rdob else None,
+            pzt_dob if (dual and c.pzt_rdob) else None,
+            name=c.name,
+        )
+    ps = problem.plant_set
+    cases = tuple(benchmark_v2_cases(vcm_plant, pzt_plant, loop_gains=ps.loop_gains, variations=ps.variations))
+    return Built(
+        problem, dt, vcm_plant, pzt_plant, vcm_nominal, pzt_nominal, vcm_controller, pzt_controller,
+        vcm_dob, pzt_dob, candidates, cases,
+    )

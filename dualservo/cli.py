@@ -1,0 +1,99 @@
+"""``dualservo run [PROBLEM.toml ...] [--out DIR] [--jobs N]`` and ``dualservo check FILE ...``.
+
+A thin shell: parse, call, print. Exit status 0 when every problem ran and every
+constraint holds, 1 when a constraint does not hold, 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _problems(paths: list[str]) -> list[Path]:
+    if paths:
+        return [Path(p) for p in paths]
+    return sorted(Path("problems").glob("*.toml"))
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from dualservo.pipeline import run_problem, write_index
+
+    out = Path(args.out)
+    status = 0
+    rows = []
+    paths = _problems(args.problems)
+    if not paths:
+        print("error: problems: no problem files given and none in problems/", file=sys.stderr)
+        return 2
+    for path in paths:
+        if not args.quiet:
+            print(f"running {path} ...", file=sys.stderr, flush=True)
+        outcome = run_problem(path, out, jobs=args.jobs, progress=not args.quiet)
+        for line in outcome.errors:
+            print(line, file=sys.stderr)
+        status = max(status, outcome.status)
+        for s in outcome.summary:
+            rows.append((outcome.name, s))
+    write_index(out)
+    if rows:
+        _print_summary(rows)
+    return status
+
+
+def _print_summary(rows) -> None:
+    head = ("problem", "candidate", "PES3s worst [%TP]", "RPEpp worst [%TP]", "stroke peak [%TP]", "constraints")
+    lines = [head]
+    for prob, s in rows:
+        lines.append((prob, s["candidate"], _f(s.get("pes_3sigma_pct")), _f(s.get("rpe_pp_pct")),
+                      _f(s.get("pzt_stroke_peak_pct")), "held" if s.get("constraints_held") else "NOT held"))
+    widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
+    for r in lines:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
+
+
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from dualservo.build import build
+    from dualservo.problem import ProblemError, load_problem
+
+    status = 0
+    for path in _problems(args.problems):
+        try:
+            build(load_problem(path), str(path))
+            print(f"ok: {path}")
+        except ProblemError as exc:
+            for line in exc.lines():
+                print(line, file=sys.stderr)
+            status = 2
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="dualservo", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run design problems and write their reports")
+    run.add_argument("problems", nargs="*", help="problem files (default: problems/*.toml)")
+    run.add_argument("--out", default="reports", help="output folder (default: reports/)")
+    run.add_argument("--jobs", type=int, default=1, help="parallel workers for plant sweeps")
+    run.add_argument("--quiet", action="store_true", help="no progress output")
+    run.set_defaults(func=_cmd_run)
+    check = sub.add_parser("check", help="validate problem files without running them")
+    check.add_argument("problems", nargs="*")
+    check.set_defaults(func=_cmd_check)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted: outputs of unfinished problems were not written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,116 @@
+"""Firmware-ready descriptions of every filter a candidate uses (CONTRACT filters.json)
+and the closed loops behind result.json (closed_loops.npz)."""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+
+from design.dualstage import DualStageDesign, LoopController
+from design.filters import notch
+from design.plants import discretize
+from design.rdob import DisturbanceObserver
+from dualservo.build import Built
+
+__all__ = ["filters_document", "closed_loop_arrays"]
+
+SIGN_CONVENTION = (
+    "pes = head position - track centre (measured, noise included); every controller acts on e = -pes; "
+    "the VCM controller acts on e_v = e + P_m_hat(u_m); u = C e for each block chain in the order listed; "
+    "polynomials are in powers of z^-1, numerator first coefficient multiplies z^0."
+)
+
+
+def _ss_block(sys: control.StateSpace, **extra) -> dict:
+    return {
+        "realisation": "ss",
+        "A": np.asarray(sys.A).tolist(),
+        "B": np.asarray(sys.B).tolist(),
+        "C": np.asarray(sys.C).tolist(),
+        "D": np.asarray(sys.D).tolist(),
+        "delay_samples": 0,
+        "sample_time_s": sys.dt,
+        **extra,
+    }
+
+
+def _tf_block(sys: control.StateSpace, **extra) -> dict:
+    tf = control.ss2tf(sys)
+    num = np.atleast_1d(np.squeeze(tf.num[0][0])).astype(float)
+    den = np.atleast_1d(np.squeeze(tf.den[0][0])).astype(float)
+    # python-control polynomials are in descending powers of z; with deg num <= deg den
+    # they read as powers of z^-1 after padding the numerator to the denominator length.
+    num = np.concatenate([np.zeros(den.size - num.size), num])
+    return {"realisation": "tf", "num": (num / den[0]).tolist(), "den": (den / den[0]).tolist(),
+            "delay_samples": 0, "sample_time_s": sys.dt, **extra}
+
+
+def _loop_blocks(prefix: str, c: LoopController) -> dict:
+    dt = c.desired.dt
+    out = {
+        f"{prefix}_lqg": _ss_block(c.ltr.controller, equation="(21)" if c.ltr.form == "filter" else "(25)",
+                                   input="e" if prefix == "pzt" else "e_v", order=1),
+        f"{prefix}_desired": _tf_block(c.desired, equation="(11)" if prefix == "vcm" else "lag, section 3.3", order=2),
+    }
+    if c.notches:
+        sos = []
+        for n in c.notches:
+            blk = _tf_block(notch(n, dt))
+            sos.append(blk["num"] + blk["den"])
+        out[f"{prefix}_notches"] = {"realisation": "sos", "sos": sos, "delay_samples": 0, "sample_time_s": dt,
+                                    "centres_hz": [n.freq_hz for n in c.notches], "order": 3}
+    out[f"{prefix}_gain"] = {"realisation": "tf", "num": [c.loop_gain], "den": [1.0], "delay_samples": 0,
+                             "sample_time_s": dt, "order": 4}
+    return out
+
+
+def _dob_blocks(prefix: str, dob: DisturbanceObserver, dt: float) -> dict:
+    q = dob.q_filter
+    structure = {"alpha": q.alpha, "period_samples": q.period, "rel_degree": q.rel_degree, "advance": q.advance,
+                 "form": "Q = (1-alpha^N) q z^-(N-m) / (1 - alpha^N q z^-N)"}
+    if q.q is not None:
+        num, den = q.q.delayed_causal()
+        structure.update({"q_delayed_num": num.tolist(), "q_delayed_den": den.tolist(),
+                          "q_truncation_error": q.q.truncation_error, "q_label": q.q.label})
+    return {
+        f"{prefix}_rdob_q": {"realisation": "tf", **_tf_block(q.to_ss(dt)), "structure": structure,
+                             "equation": "(36) with (37)/(38)"},
+        f"{prefix}_rdob_nominal_inverse": _tf_block(dob.inverse, equation="P_n^-1 = z^-m P^-1"),
+    }
+
+
+def filters_document(built: Built, extra: dict[str, dict] | None = None) -> dict:
+    """filters.json: by candidate, then by block name."""
+    doc = {"schema": 1, "sample_time_s": built.dt, "sign_convention": SIGN_CONVENTION, "candidates": {}}
+    for name, d in built.candidates.items():
+        blocks = _loop_blocks("vcm", d.vcm)
+        if d.dual_stage:
+            blocks.update(_loop_blocks("pzt", d.pzt))
+            blocks["pm_hat"] = _tf_block(d.pm_hat, equation="(5)", note="PZT output estimate of Fig. 3")
+        if d.vcm_dob is not None:
+            blocks.update(_dob_blocks("vcm", d.vcm_dob, built.dt))
+        if d.pzt_dob is not None:
+            blocks.update(_dob_blocks("pzt", d.pzt_dob, built.dt))
+        if extra and name in extra:
+            blocks.update(extra[name])
+        doc["candidates"][name] = blocks
+    return doc
+
+
+def closed_loop_arrays(built: Built) -> dict[str, np.ndarray]:
+    """closed_loops.npz: each candidate's closed loop and open loops on the nominal plant."""
+    out: dict[str, np.ndarray] = {"dt": np.array(built.dt)}
+    pv = discretize(built.vcm_plant, built.dt)
+    pm = discretize(built.pzt_plant, built.dt) if built.pzt_plant is not None else None
+    for name, d in built.candidates.items():
+        cl = d.closed_loop(pv, pm if d.dual_stage else None)
+        for k, m in zip("ABCD", (cl.A, cl.B, cl.C, cl.D)):
+            out[f"{name}:{k}"] = np.asarray(m, float)
+        lv, lm = d.loops(pv, pm if d.dual_stage else None)
+        for tag, sys in (("Lvcm", lv), ("Lpzt", lm)):
+            if sys is None:
+                continue
+            for k, m in zip("ABCD", (sys.A, sys.B, sys.C, sys.D)):
+                out[f"{name}:{tag}:{k}"] = np.asarray(m, float)
+    return out
+

@@ -1,0 +1,290 @@
+"""The problem-file schema: one TOML file per design problem, every number with its unit.
+
+Validated when loaded with pydantic (``extra="forbid"``, strict types, no NaN/inf):
+an unknown key, a wrong type or an out-of-range value is a :class:`ProblemError`
+carrying one ``(key, reason)`` per error, printed by the CLI as
+``error: FILE: KEY: reason``. ``docs/problems.md`` is generated from this module.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = [
+    "ProblemError",
+    "Problem",
+    "load_problem",
+    "parse_problem",
+]
+
+
+class ProblemError(ValueError):
+    """Bad input in a problem file; ``errors`` holds ``(dotted key, reason)`` pairs."""
+
+    def __init__(self, path: str, errors: list[tuple[str, str]]):
+        self.path = path
+        self.errors = errors
+        super().__init__("; ".join(f"{k}: {r}" for k, r in errors))
+
+    def lines(self) -> list[str]:
+        return [f"error: {self.path}: {k}: {r}" for k, r in self.errors]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+class ModeSpec(_Strict):
+    """One resonance of a modal plant (Table 1)."""
+
+    freq_hz: PositiveFloat = Field(description="natural frequency [Hz]")
+    damping: NonNegFloat = Field(description="damping ratio [-]")
+    gain: float = Field(description="modal gain [-], meaning set by the plant's mode_numerator")
+
+
+class Assumption(_Strict):
+    """A reconstruction: what the report prints (if anything), what is used, and why."""
+
+    key: str = Field(description="dotted key of the problem value this assumption sets")
+    printed: str = Field(default="not given", description="the report's value or wording")
+    used: str = Field(description="the value used here")
+    reason: str = Field(description="why; the equation, table or source it comes from")
+
+
+class TimingSpec(_Strict):
+    """Spindle speed, servo sectors and the PES sample time."""
+
+    rpm: PositiveFloat = Field(7200.0, description="spindle speed [rev/min]")
+    sectors: Annotated[int, Field(ge=1)] = Field(220, description="servo sectors per revolution [-]")
+    sample_time_s: PositiveFloat | None = Field(
+        None, description="PES sample time [s]; default 60/(rpm*sectors)"
+    )
+
+    @property
+    def dt(self) -> float:
+        return self.sample_time_s if self.sample_time_s is not None else 60.0 / (self.rpm * self.sectors)
+
+
+class VcmPlantSpec(_Strict):
+    """Full-order VCM model, eq. (1): ``K_V/s^2 + sum of modes``, ``K_V = k_v k_y``."""
+
+    kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v [m/(s^2 A)]")
+    ky_track_per_m: PositiveFloat = Field(3.937e6, description="position measurement gain k_y [track/m]")
+    mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
+        "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
+    )
+    input_delay_s: NonNegFloat = Field(0.0, description="input delay (computation and hold) [s]")
+    modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
+
+
+class PztPlantSpec(_Strict):
+    """Full-order PZT model, eq. (2): ``K_p + sum of modes``."""
+
+    kp_track_per_V: PositiveFloat = Field(description="static gain K_p [track/V]")
+    mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
+        "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
+    )
+    input_delay_s: NonNegFloat = Field(0.0, description="input delay [s]; eq. (5) implies one sample")
+    modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
+
+
+class PlantSpec(_Strict):
+    vcm: VcmPlantSpec = Field(default_factory=VcmPlantSpec)
+    pzt: PztPlantSpec | None = None
+
+
+class PlantSetSpec(_Strict):
+    """Which plants every candidate is judged on (the benchmark's Ver.2 set by default)."""
+
+    variations: Literal["ver2", "nominal"] = Field("ver2", description="NSS Ver.2 18-plant set, or nominal only")
+    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field([1.0, 1.1, 0.9], description="loop-gain multipliers [-]")
+
+
+class NotchParams(_Strict):
+    """``(s^2 + 2 zeta_zero w s + w^2)/(s^2 + 2 zeta_pole w s + w^2)``, Tustin, prewarped."""
+
+    freq_hz: PositiveFloat = Field(description="centre frequency [Hz], below Nyquist")
+    zeta_zero: NonNegFloat = Field(description="zero damping [-]")
+    zeta_pole: PositiveFloat = Field(description="pole damping [-]")
+
+
+class LtrSpec(_Strict):
+    """Discrete LQG/LTR parameters, eq. (13)-(19)."""
+
+    mu: PositiveFloat = Field(description="measurement-noise variance mu, eq. (13) [track^2]")
+    control_weight: PositiveFloat = Field(description="cheap-control weight R, eq. (17) [-]")
+    form: Literal["filter", "predictor"] = Field("filter", description="controller (21) or (25)")
+
+
+class VcmDesignSpec(_Strict):
+    """VCM controller: integrator (11), LQG/LTR, notches, gain k (section 3.3)."""
+
+    nominal_b: Literal["as_printed", "zoh"] = Field(
+        "as_printed", description="B of eq. (4): [T^2, T] k_y k_v as printed, or the exact ZOH [T^2/2, T]"
+    )
+    ltr: LtrSpec = Field(default_factory=lambda: LtrSpec(mu=1e8, control_weight=1e-13))
+    gain: PositiveFloat = Field(5000.0, description="bandwidth-extension gain k [-]")
+    notches: list[NotchParams] = Field(default_factory=list, description="notch filters in series [-]")
+
+
+class PztDesignSpec(_Strict):
+    """PZT controller: lag compensator, LQG/LTR, notches, gain k (section 3.3)."""
+
+    km_track_per_V: PositiveFloat = Field(description="nominal PZT gain K_m of eq. (5) [track/V]")
+    lag_zero_hz: PositiveFloat = Field(description="lag compensator zero [Hz]")
+    lag_pole_hz: PositiveFloat = Field(description="lag compensator pole [Hz], below the zero")
+    lag_discretization: Literal["zoh", "tustin"] = Field("zoh", description="c2d method of the lag")
+    ltr: LtrSpec = Field(default_factory=lambda: LtrSpec(mu=5e-5, control_weight=2e-4))
+    gain: PositiveFloat = Field(20.0, description="gain k [-]")
+    notches: list[NotchParams] = Field(default_factory=list, description="notch filters in series [-]")
+
+    @model_validator(mode="after")
+    def _lag(self) -> "PztDesignSpec":
+        if not self.lag_pole_hz < self.lag_zero_hz:
+            raise ValueError("lag_pole_hz must be below lag_zero_hz for a lag compensator")
+        return self
+
+
+class RdobSpec(_Strict):
+    """Enhanced RDOB, eq. (36)-(38)."""
+
+    alpha: Annotated[float, Field(ge=0, lt=1)] = Field(description="tuning parameter alpha in [0, 1) [-]")
+    period_samples: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="disturbance period N [samples]; default the servo sectors"
+    )
+    n0: Annotated[int, Field(ge=0)] = Field(description="order of the zero-phase low-pass q0, eq. (37) [-]")
+    band_hz: Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)] | None = Field(
+        None, description="zero-phase Butterworth band-pass edges, eq. (38) [Hz]"
+    )
+    band_order: Annotated[int, Field(ge=1, le=8)] = Field(2, description="band-pass prototype order [-]")
+    band_tail_tolerance: PositiveFloat = Field(
+        1e-9, description="l1 tail of the truncated anti-causal band-pass part [-]"
+    )
+
+    @model_validator(mode="after")
+    def _band(self) -> "RdobSpec":
+        if self.band_hz is not None and not self.band_hz[0] < self.band_hz[1]:
+            raise ValueError("band_hz: the low edge must be below the high edge")
+        return self
+
+
+class DesignSpec(_Strict):
+    vcm: VcmDesignSpec = Field(default_factory=VcmDesignSpec)
+    pzt: PztDesignSpec | None = None
+    vcm_rdob: RdobSpec | None = None
+    pzt_rdob: RdobSpec | None = None
+
+
+class CandidateSpec(_Strict):
+    """A controller configuration to judge: stages and which RDOBs are on."""
+
+    name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="unique name, [a-z0-9_]+")
+    role: Literal["baseline", "candidate"] = Field("candidate", description="the baseline is the report's design")
+    stages: Literal["single", "dual"] = Field("dual", description="VCM only, or VCM + PZT")
+    vcm_rdob: bool = Field(False, description="RDOB on the VCM loop (Figs. 12-13)")
+    pzt_rdob: bool = Field(False, description="RDOB on the PZT loop (Fig. 14)")
+    source: Literal["design", "convex", "refined"] = Field("design", description="where its filters come from")
+
+
+class Problem(_Strict):
+    """A design problem."""
+
+    schema_version: Literal[1] = Field(1, alias="schema", description="problem-file schema version")
+    title: str = Field(description="one line")
+    kind: Literal["seed_reproduction", "validation", "redesign"] = Field(description="what the problem does")
+    description: str = Field("", description="free text")
+    timing: TimingSpec = Field(default_factory=TimingSpec)
+    plant: PlantSpec = Field(default_factory=PlantSpec)
+    plant_set: PlantSetSpec = Field(default_factory=PlantSetSpec)
+    design: DesignSpec = Field(default_factory=DesignSpec)
+    candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(description="at least one, exactly one baseline")
+    as_written: dict[str, bool | int | float | str | list] = Field(
+        default_factory=dict,
+        description="seed_reproduction: dotted keys and the report's literal values, for the as-written comparison",
+    )
+    assumptions: list[Assumption] = Field(default_factory=list, description="every reconstruction, with its reason")
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True, populate_by_name=True)
+
+    @model_validator(mode="after")
+    def _consistency(self) -> "Problem":
+        names = [c.name for c in self.candidates]
+        if len(set(names)) != len(names):
+            raise ValueError(f"candidate names must be unique, got {names}")
+        if sum(c.role == "baseline" for c in self.candidates) != 1:
+            raise ValueError("exactly one candidate must have role = 'baseline'")
+        return self
+
+
+def _dotted(loc: tuple) -> str:
+    parts = []
+    for p in loc:
+        if isinstance(p, int):
+            parts[-1] = f"{parts[-1]}[{p}]" if parts else f"[{p}]"
+        else:
+            parts.append(str(p))
+    return ".".join(parts) if parts else "(file)"
+
+
+def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
+    """Cross-field checks pydantic cannot express per field."""
+    errors: list[tuple[str, str]] = []
+    dt = p.timing.dt
+    nyq = 0.5 / dt
+    for c in p.candidates:
+        if c.stages == "dual" and (p.design.pzt is None or p.plant.pzt is None):
+            errors.append((f"candidates.{c.name}", "a dual-stage candidate needs [design.pzt] and [plant.pzt]"))
+        if c.vcm_rdob and p.design.vcm_rdob is None:
+            errors.append((f"candidates.{c.name}", "vcm_rdob = true needs a [design.vcm_rdob] section"))
+        if c.pzt_rdob and (p.design.pzt_rdob is None or c.stages != "dual"):
+            errors.append((f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]"))
+    for name, spec in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
+        if spec is not None and spec.band_hz is not None and spec.band_hz[1] >= nyq:
+            errors.append((f"{name}.band_hz", f"the high edge {spec.band_hz[1]} Hz is not below Nyquist {nyq:.1f} Hz"))
+    for name, d in (("design.vcm", p.design.vcm), ("design.pzt", p.design.pzt)):
+        if d is None:
+            continue
+        for i, n in enumerate(d.notches):
+            if n.freq_hz >= nyq:
+                errors.append((f"{name}.notches[{i}].freq_hz", f"{n.freq_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
+    return errors
+
+
+def parse_problem(data: dict, path: str = "<problem>") -> Problem:
+    """Validate a parsed TOML document; raise :class:`ProblemError` listing every error."""
+    try:
+        problem = Problem.model_validate(data)
+    except ValidationError as exc:
+        errors = []
+        for e in exc.errors():
+            msg = e["msg"]
+            if e["type"] == "extra_forbidden":
+                msg = "unknown key"
+            errors.append((_dotted(e["loc"]), msg))
+        raise ProblemError(path, errors) from None
+    errors = _semantic_checks(problem)
+    if errors:
+        raise ProblemError(path, errors)
+    return problem
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(str(path), [("(file)", f"cannot read: {exc}")]) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(str(path), [("(file)", f"malformed TOML: {exc}")]) from None
+    return parse_problem(data, str(path))

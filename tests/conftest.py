@@ -1,0 +1,26 @@
+"""Shared fixtures: the seed's sample time and models."""
+
+import numpy as np
+import pytest
+
+from design.plants import ModalPlant, Mode
+
+# Section 2 of the seed report.
+DT = 3.7879e-5
+KV, KY = 951.2, 3.937e6
+TABLE1_VCM = ((4100.0, 0.03, -1.0), (5000.0, 0.01, 0.3), (7000.0, 0.01, -1.0), (12300.0, 0.005, 1.0), (16400.0, 0.005, -1.0))
+
+
+@pytest.fixture
+def dt() -> float:
+    return DT
+
+
+@pytest.fixture
+def vcm_full() -> ModalPlant:
+    return ModalPlant("double_integrator", KV * KY, tuple(Mode(*m) for m in TABLE1_VCM), "k_g")
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20261213)

@@ -1,0 +1,59 @@
+"""Margins robust to lightly damped resonances: closed-form loops, python-control where
+it is reliable, and a resonant loop where its polynomial method is not."""
+
+import control
+import numpy as np
+import pytest
+
+from design.lti import freqresp
+from design.margins import margins
+
+from .conftest import DT
+
+
+def test_integrator_loop_closed_form():
+    # L = k T z/(z - 1): |L| = 1 where k T = 2 sin(w T/2); phase = -90 + wT/2
+    k = 2000.0
+    loop = control.ss([[1.0]], [[1.0]], [[k * DT]], [[k * DT]], DT)
+    m = margins(loop)
+    wc = 2 / DT * np.arcsin(k * DT / 2)
+    assert m.phase_margin_hz == pytest.approx(wc / (2 * np.pi), rel=1e-8)
+    assert m.phase_margin_deg == pytest.approx(90 + np.degrees(wc * DT / 2), rel=1e-8)
+    assert np.isnan(m.gain_margin_db)
+
+
+def test_delayed_gain_has_its_gain_margin_at_nyquist():
+    # L = g z^-2 / (1 - 0.5 z^-1)... simpler: L = g/z at Nyquist is -g: GM = -20 log10 g
+    loop = control.ss([[0.0]], [[1.0]], [[0.4]], [[0.0]], DT)
+    m = margins(loop)
+    assert m.gain_margin_hz == pytest.approx(0.5 / DT, rel=1e-9)
+    assert m.gain_margin_db == pytest.approx(-20 * np.log10(0.4), rel=1e-9)
+
+
+def test_agrees_with_python_control_on_a_low_order_loop():
+    loop = control.tf2ss(control.c2d(control.tf([3e6], [1, 800, 0]), DT))
+    m = margins(loop)
+    gm, pm, wpc, wgc = control.margin(loop)
+    assert m.phase_margin_deg == pytest.approx(pm, abs=1e-6)
+    assert m.phase_margin_hz == pytest.approx(wgc / (2 * np.pi), rel=1e-6)
+    assert m.gain_margin_db == pytest.approx(20 * np.log10(gm), abs=1e-6)
+
+
+def test_lightly_damped_resonance_crossings_are_all_found():
+    """A loop whose 0.002-damped resonance pokes above 0 dB: every crossing is found and
+    each one checks out on the exact response."""
+    w = 2 * np.pi * 5000.0
+    cont = control.tf([6e6], [1, 300, 0]) * control.tf([w * w * 1.4], [1, 2 * 0.002 * w, w * w]) + control.tf([0.0], [1])
+    loop = control.tf2ss(control.c2d(cont, DT))
+    m = margins(loop)
+    assert len(m.gain_crossings) >= 3
+    for c in m.gain_crossings:
+        assert abs(abs(freqresp(loop, [c.freq_hz])[0]) - 1) < 1e-9
+    for c in m.phase_crossings:
+        v = freqresp(loop, [c.freq_hz])[0]
+        assert abs(v.imag) < 1e-9 * abs(v) and v.real < 0
+
+
+def test_callable_loop_needs_grid_and_dt():
+    with pytest.raises(ValueError, match="dt and grid"):
+        margins(lambda f: np.ones_like(f, dtype=complex))

@@ -1,0 +1,3 @@
+"""What judges a design: disturbances, closed-loop simulation, metrics, constraints,
+comparison against the baseline, and report rendering. Imports ``design``, never the
+reverse."""

@@ -1,0 +1,164 @@
+"""Closed-loop simulation of the dual-stage structure on a set of full-order plants.
+
+The whole structure of Figs. 3, 9, 12-14 is simulated sample by sample: the VCM and
+PZT controllers, ``P_m_hat``, the notches, both RDOBs (``z^-N`` as ring buffers, the
+zero-phase filters with their borrowed delay), PZT stroke saturation and the input
+delay of the plants. One call simulates one candidate on every case, vectorised over
+cases, in a compiled loop (:mod:`validation._kernels`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import control
+import numpy as np
+
+from design.dualstage import DualStageDesign
+from design.plants import PlantCase, discretize
+from design.rdob import DisturbanceObserver
+from validation._kernels import simulate_chunks
+from validation.disturbances import Disturbances
+
+__all__ = ["SimulationResult", "simulate", "skip_samples"]
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """Per-case accumulators of one simulation (case order as given)."""
+
+    labels: tuple[str, ...]
+    sector_sum: np.ndarray  # (N, n_cases) sum of PES per sector [track]
+    sector_sq: np.ndarray  # (N, n_cases)
+    stats: np.ndarray  # (10, n_cases), see simulate_chunks
+    revolutions: int
+    recorded: dict[str, np.ndarray]  # pes, pzt, uv, um for the recorded cases, (n_rec, n)
+    u_limit_V: float
+    dt: float
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return self.stats[9] > 0
+
+
+def skip_samples(dt: float, skip_s: float = 10e-3) -> int:
+    """Samples discarded at the start (the benchmark drops the first 10 ms)."""
+    return int(np.ceil(skip_s / dt - 1e-9))
+
+
+def _siso(sys: control.StateSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    A = np.ascontiguousarray(np.asarray(sys.A, float).reshape(sys.nstates, sys.nstates))
+    B = np.ascontiguousarray(np.asarray(sys.B, float).reshape(sys.nstates))
+    C = np.ascontiguousarray(np.asarray(sys.C, float).reshape(sys.nstates))
+    D = float(np.asarray(sys.D).item())
+    if sys.nstates == 0:
+        A, B, C = np.zeros((1, 1)), np.zeros(1), np.zeros(1)
+    return A, B, C, D
+
+
+def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = plants[0].nstates
+    if any(p.nstates != n for p in plants):
+        raise ValueError("every plant of a set must have the same state dimension")
+    for p in plants:
+        if np.any(np.asarray(p.D) != 0):
+            raise ValueError("the simulator needs strictly proper discrete plants (D = 0)")
+    A = np.stack([np.asarray(p.A, float) for p in plants], axis=-1)
+    B = np.stack([np.asarray(p.B, float)[:, 0] for p in plants], axis=-1)
+    C = np.stack([np.asarray(p.C, float)[0] for p in plants], axis=-1)
+    return np.ascontiguousarray(A), np.ascontiguousarray(B), np.ascontiguousarray(C)
+
+
+def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> tuple:
+    if dob is None:
+        z = np.zeros((1, 1))
+        return (False, z, np.zeros(1), np.zeros(1), 0.0, 0.0, 1, 1, 0, np.ones(1), np.ones(1), 2, 2)
+    A, B, C, D = _siso(dob.inverse)
+    q = dob.q_filter
+    if q.form != "corrected":
+        raise ValueError("the simulator implements the Q filter that satisfies identity (28)")
+    if q.q is None:
+        nq, dq = np.ones(1), np.ones(1)
+    else:
+        nq, dq = q.q.delayed_causal()
+        nq, dq = nq / dq[0], dq / dq[0]
+    N, m, adv = q.period, q.rel_degree, q.advance
+    lw = N - m - adv + 1
+    ld = max(N - adv, dq.size) + 1
+    return (True, A, B, C, D, q.alpha_n, N, m, adv, np.ascontiguousarray(nq), np.ascontiguousarray(dq), lw, ld)
+
+
+def simulate(
+    design: DualStageDesign,
+    cases: list[PlantCase],
+    dist: Disturbances,
+    *,
+    period: int,
+    stroke_limit_track: float = np.inf,
+    saturate: bool = True,
+    record: int = 1,
+    chunks: int = 2,
+) -> SimulationResult:
+    """Simulate ``design`` on every case with the same disturbance realisation.
+
+    Parameters
+    ----------
+    period : int
+        Sectors per revolution ``N`` (for the RPE/NRPE split).
+    stroke_limit_track : float
+        PZT stroke limit [track]; enforced as the drive-voltage limit
+        ``stroke_limit / G_pzt(0)`` of each case's nominal static gain.
+    saturate : bool
+        False leaves the PZT unsaturated (samples beyond the limit are still counted).
+    record : int
+        How many leading cases to record sample by sample (PES, PZT, inputs).
+    """
+    dt = dist.dt
+    pv = [discretize(c.vcm, dt) for c in cases]
+    Av, Bv, Cv = _stack(pv)
+    has_pzt = design.dual_stage
+    if has_pzt:
+        if any(c.pzt is None for c in cases):
+            raise ValueError("a dual-stage candidate needs a PZT plant in every case")
+        pm = [discretize(c.pzt, dt) for c in cases]
+        Am, Bm, Cm = _stack(pm)
+        dc = float(abs(replace(cases[0].pzt, loop_gain=1.0).response_s(np.array([1e-9]))[0]))
+        u_lim = stroke_limit_track / dc if np.isfinite(stroke_limit_track) else np.inf
+    else:
+        Am, Bm, Cm = np.zeros((1, 1, len(cases))), np.zeros((1, len(cases))), np.zeros((1, len(cases)))
+        u_lim = np.inf
+    cv = _siso(design.vcm.ss())
+    if has_pzt:
+        cm, ph = _siso(design.pzt.ss()), _siso(design.pm_hat)
+    else:
+        cm = ph = (np.zeros((1, 1)), np.zeros(1), np.zeros(1), 0.0)
+    if ph[3] != 0.0:
+        raise ValueError("P_m_hat must be strictly proper (eq. (5) has a one-sample delay)")
+    vargs = _rdob_args(design.vcm_dob, dt)
+    margs = _rdob_args(design.pzt_dob if has_pzt else None, dt)
+    n = dist.n
+    k0 = skip_samples(dt)
+    revs = (n - k0) // period
+    n_keep_end = k0 + revs * period  # whole revolutions only
+    nc = len(cases)
+    chunks = max(1, min(chunks, nc))
+    bounds = np.linspace(0, nc, chunks + 1).round().astype(np.int64)
+    record = min(record, int(bounds[1]))
+    sec_sum = np.zeros((period, nc))
+    sec_sq = np.zeros((period, nc))
+    stats = np.zeros((10, nc))
+    stats[0] = -np.inf
+    stats[1] = np.inf
+    rec = [np.zeros((max(record, 1), n_keep_end)) for _ in range(4)]
+    simulate_chunks(
+        chunks, bounds,
+        np.ascontiguousarray(dist.force_A[:n_keep_end]), np.ascontiguousarray(dist.output_track[:n_keep_end]),
+        np.ascontiguousarray(dist.noise_track[:n_keep_end]),
+        Av, Bv, Cv, Am, Bm, Cm, has_pzt,
+        *cv, *cm, *ph,
+        *vargs, *margs,
+        float(u_lim), k0, period, saturate, sec_sum, sec_sq, stats, record, *rec,
+    )
+    names = ("pes", "pzt", "uv", "um")
+    recorded = {k: v[:record] for k, v in zip(names, rec)} if record else {}
+    return SimulationResult(tuple(c.label for c in cases), sec_sum, sec_sq, stats, revs, recorded, float(u_lim), dt)

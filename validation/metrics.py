@@ -1,0 +1,81 @@
+"""PES metrics by the benchmark's protocol (``hdd_benchmark.md``, "Evaluation"), in %TP.
+
+Per sector ``s`` over the ``R`` whole revolutions kept: ``RPE(s)`` is the mean over
+revolutions and ``NRPE = PES - RPE``. ``RPEpp = max RPE - min RPE``,
+``TPEpp = max PES - min PES``, ``NRPE3sigma = 3 sqrt(mean_s var_s(NRPE))`` (per-sector
+variance with ``R - 1`` in the denominator, as MATLAB's ``std``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from validation.engine import SimulationResult
+
+__all__ = ["PesMetrics", "case_metrics", "metrics_from_series", "worst_case", "METRIC_KEYS"]
+
+METRIC_KEYS = (
+    "nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct",
+    "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct", "pzt_saturated_samples",
+)
+_WORSE_IS_LARGER = METRIC_KEYS  # every metric: larger is worse
+
+
+@dataclass(frozen=True)
+class PesMetrics:
+    nrpe_3sigma_pct: float
+    rpe_pp_pct: float
+    tpe_pp_pct: float
+    pes_3sigma_pct: float
+    pzt_stroke_peak_pct: float
+    pzt_stroke_3sigma_pct: float
+    pzt_saturated_samples: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def case_metrics(sim: SimulationResult) -> list[PesMetrics]:
+    """Metrics of every case of a simulation."""
+    R = sim.revolutions
+    out = []
+    for c in range(sim.stats.shape[1]):
+        s1, s2 = sim.sector_sum[:, c], sim.sector_sq[:, c]
+        rpe = s1 / R
+        var = np.maximum(s2 - R * rpe**2, 0.0) / (R - 1)
+        st = sim.stats[:, c]
+        n = st[7]
+        pes_var = max(st[3] / n - (st[2] / n) ** 2, 0.0) * n / (n - 1)
+        ym_var = max(st[5] / n - (st[4] / n) ** 2, 0.0) * n / (n - 1)
+        out.append(PesMetrics(
+            nrpe_3sigma_pct=float(100 * 3 * np.sqrt(np.mean(var))),
+            rpe_pp_pct=float(100 * (rpe.max() - rpe.min())),
+            tpe_pp_pct=float(100 * (st[0] - st[1])),
+            pes_3sigma_pct=float(100 * 3 * np.sqrt(pes_var)),
+            pzt_stroke_peak_pct=float(100 * st[6]),
+            pzt_stroke_3sigma_pct=float(100 * 3 * np.sqrt(ym_var)),
+            pzt_saturated_samples=int(st[8]),
+        ))
+    return out
+
+
+def metrics_from_series(pes: np.ndarray, pzt: np.ndarray, period: int, saturated: int = 0) -> PesMetrics:
+    """The same metrics from recorded series (already trimmed to whole revolutions)."""
+    R = pes.size // period
+    rev = pes[: R * period].reshape(R, period)
+    rpe = rev.mean(axis=0)
+    var = rev.var(axis=0, ddof=1)
+    return PesMetrics(
+        float(100 * 3 * np.sqrt(var.mean())), float(100 * np.ptp(rpe)), float(100 * np.ptp(pes)),
+        float(100 * 3 * np.std(pes, ddof=1)), float(100 * np.max(np.abs(pzt))), float(100 * 3 * np.std(pzt, ddof=1)),
+        int(saturated),
+    )
+
+
+def worst_case(metrics: list[PesMetrics]) -> PesMetrics:
+    """Element-wise worst (largest) over cases."""
+    d = {k: max(getattr(m, k) for m in metrics) for k in METRIC_KEYS}
+    d["pzt_saturated_samples"] = int(d["pzt_saturated_samples"])
+    return PesMetrics(**d)
