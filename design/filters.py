@@ -64,41 +64,53 @@ def lag_compensator(
 
 @dataclass(frozen=True)
 class NotchSpec:
-    """A second-order notch ``(s^2 + 2 zeta_z w s + w^2) / (s^2 + 2 zeta_p w s + w^2)``.
+    """A second-order section with unit static gain,
+    ``(w_p^2 / w_z^2) (s^2 + 2 zeta_z w_z s + w_z^2) / (s^2 + 2 zeta_p w_p s + w_p^2)``.
 
-    ``zeta_zero < zeta_pole`` gives a notch of depth ``zeta_zero / zeta_pole`` at ``w``.
+    With ``pole_freq_hz`` unset (``w_p = w_z``) it is a notch of depth
+    ``zeta_zero / zeta_pole`` at ``freq_hz``; with it set, the general biquad that HDD
+    servo firmware uses to phase-stabilise a resonance.
     """
 
     freq_hz: float
     zeta_zero: float
     zeta_pole: float
+    pole_freq_hz: float | None = None
 
     def __post_init__(self) -> None:
-        if not self.freq_hz > 0:
-            raise ValueError(f"notch frequency must be > 0 Hz, got {self.freq_hz}")
+        if not self.freq_hz > 0 or (self.pole_freq_hz is not None and not self.pole_freq_hz > 0):
+            raise ValueError(f"notch frequencies must be > 0 Hz, got {self}")
         if not (0 <= self.zeta_zero and self.zeta_pole > 0):
             raise ValueError(f"notch dampings must be zeta_zero >= 0, zeta_pole > 0, got {self}")
 
     @property
+    def pole_hz(self) -> float:
+        return self.freq_hz if self.pole_freq_hz is None else self.pole_freq_hz
+
+    @property
     def depth_db(self) -> float:
+        """Depth at the centre of a plain notch (``pole_freq_hz`` unset)."""
         return float(20 * np.log10(max(self.zeta_zero, 1e-300) / self.zeta_pole))
 
 
 def notch(spec: NotchSpec, dt: float) -> control.StateSpace:
-    """Tustin discretisation of a notch, prewarped at its centre frequency.
+    """Tustin discretisation prewarped at the zero frequency, unit static gain.
 
-    Above Nyquist the centre is aliased; a notch must lie below ``1/(2 dt)``.
+    A centre at or above Nyquist would alias; it is refused.
     """
-    if spec.freq_hz >= 0.5 / dt:
-        raise ValueError(f"notch at {spec.freq_hz} Hz is not below Nyquist {0.5 / dt:.1f} Hz")
-    w = 2 * np.pi * spec.freq_hz
-    c = w / np.tan(w * dt / 2)  # s = c (z - 1)/(z + 1)
-    def quad(zeta: float) -> np.ndarray:
+    nyq = 0.5 / dt
+    if spec.freq_hz >= nyq or spec.pole_hz >= nyq:
+        raise ValueError(f"notch at {spec.freq_hz} / {spec.pole_hz} Hz is not below Nyquist {nyq:.1f} Hz")
+    wz, wp = 2 * np.pi * spec.freq_hz, 2 * np.pi * spec.pole_hz
+    c = wz / np.tan(wz * dt / 2)  # s = c (z - 1)/(z + 1)
+
+    def quad(zeta: float, w: float) -> np.ndarray:
         # (s^2 + 2 zeta w s + w^2) with s = c (z-1)/(z+1), times (z+1)^2
         return np.array(
             [c * c + 2 * zeta * w * c + w * w, 2 * (w * w - c * c), c * c - 2 * zeta * w * c + w * w]
         )
-    num, den = quad(spec.zeta_zero), quad(spec.zeta_pole)
+
+    num, den = quad(spec.zeta_zero, wz), quad(spec.zeta_pole, wp) * (wz * wz) / (wp * wp)
     return control.tf2ss(control.tf(num / den[0], den / den[0], dt))
 
 

@@ -159,7 +159,8 @@ def margins(
             phase_x.append(Crossing(float(fx), float(-20 * np.log10(abs(v)))))
     # At Nyquist a real rational loop is real: a crossing if it is negative there.
     v_nyq = at(nyq)
-    if f[-1] >= nyq * (1 - 1e-12) and v_nyq.real < 0 and abs(v_nyq.imag) <= 1e-9 * abs(v_nyq):
+    at_nyq = any(abs(c.freq_hz - nyq) <= 1e-9 * nyq for c in phase_x)
+    if not at_nyq and f[-1] >= nyq * (1 - 1e-12) and v_nyq.real < 0 and abs(v_nyq.imag) <= 1e-9 * abs(v_nyq):
         phase_x.append(Crossing(float(nyq), float(-20 * np.log10(abs(v_nyq)))))
 
     if phase_x:

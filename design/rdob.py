@@ -41,7 +41,13 @@ __all__ = [
 
 @dataclass(frozen=True)
 class RdobQ:
-    """The enhanced RDOB's Q filter, eq. (36), with its zero-phase shaping ``q``.
+    """The enhanced RDOB's Q filter, eq. (36), with its zero-phase shaping.
+
+    ``Q = (1 - a^N) h z^-(N-m) / (1 - a^N q z^-N)`` where ``q`` shapes the comb's poles
+    and ``h`` its numerator; the report's filter has ``h = q`` (then
+    ``1 - z^-m Q = (1 - q z^-N)/(1 - a^N q z^-N)``, identity (28) for ``q = 1``). A
+    separate ``h`` is the linear decision of the convex redesign ("numerators over a
+    fixed pole basis").
 
     Attributes
     ----------
@@ -52,9 +58,11 @@ class RdobQ:
     rel_degree : int
         ``m``, relative degree of the plant model.
     q : ZeroPhaseFilter or None
-        Zero-phase shaping (None: ``q = 1``).
+        Zero-phase shaping of the poles (None: ``q = 1``).
     form : {"corrected", "as_printed"}
         The filter satisfying (28), or eq. (36) exactly as printed.
+    h : ZeroPhaseFilter or None
+        Numerator shaping; None means ``h = q``.
     """
 
     alpha: float
@@ -62,6 +70,7 @@ class RdobQ:
     rel_degree: int
     q: ZeroPhaseFilter | None = None
     form: Literal["corrected", "as_printed"] = "corrected"
+    h: ZeroPhaseFilter | None = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.alpha < 1:
@@ -70,18 +79,30 @@ class RdobQ:
             raise ValueError(f"the period N must be >= 1 sample, got {self.period}")
         if self.rel_degree < 0:
             raise ValueError(f"the relative degree m must be >= 0, got {self.rel_degree}")
-        adv = self.advance
-        if self.period - self.rel_degree - adv < 0 or self.period - adv < 1:
+        N, m = self.period, self.rel_degree
+        if N - m - self.advance_h < 0 or N - self.advance_q < 1:
             raise DesignError(
-                f"the zero-phase filters borrow {adv} forward steps but z^-(N-m) with N={self.period}, "
-                f"m={self.rel_degree} only has {self.period - self.rel_degree}: lower n0 or the band-pass length"
+                f"the zero-phase filters borrow {max(self.advance_h, self.advance_q)} forward steps but "
+                f"z^-(N-m) with N={N}, m={m} only has {N - m}: lower n0 or the band-pass length"
             )
-        if self.form == "as_printed" and self.q is not None:
+        if self.form == "as_printed" and (self.q is not None or self.h is not None):
             raise ValueError("the as-printed eq. (36) has no q filter")
 
     @property
-    def advance(self) -> int:
+    def numerator(self) -> ZeroPhaseFilter | None:
+        return self.q if self.h is None else self.h
+
+    @property
+    def advance_q(self) -> int:
         return 0 if self.q is None else self.q.advance
+
+    @property
+    def advance_h(self) -> int:
+        return 0 if self.numerator is None else self.numerator.advance
+
+    @property
+    def advance(self) -> int:
+        return max(self.advance_q, self.advance_h)
 
     @property
     def alpha_n(self) -> float:
@@ -90,6 +111,10 @@ class RdobQ:
     def q_response(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
         return np.ones(np.shape(f_hz)) if self.q is None else self.q.response(f_hz, dt)
 
+    def h_response(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
+        h = self.numerator
+        return np.ones(np.shape(f_hz)) if h is None else h.response(f_hz, dt)
+
     def response(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
         """``Q(e^{-jw})`` in closed form."""
         w = 2 * np.pi * np.asarray(f_hz, float) * dt
@@ -97,8 +122,7 @@ class RdobQ:
         zN = np.exp(-1j * w * N)
         if self.form == "as_printed":
             return (1 - aN * np.exp(-1j * w * (N - m))) / (1 - aN * zN)
-        q = self.q_response(f_hz, dt)
-        return (1 - aN) * q * np.exp(-1j * w * (N - m)) / (1 - aN * q * zN)
+        return (1 - aN) * self.h_response(f_hz, dt) * np.exp(-1j * w * (N - m)) / (1 - aN * self.q_response(f_hz, dt) * zN)
 
     def one_minus_zmq(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
         """``1 - z^-m Q`` (the factor the RDOB puts into the sensitivity, eq. (28), (31))."""
@@ -112,10 +136,24 @@ class RdobQ:
         zN = np.exp(-1j * w * self.period)
         return (1 - q * zN) / (1 - self.alpha_n * q * zN)
 
-    def to_ss(self, dt: float) -> control.StateSpace:
-        """A causal realisation; the ``z^-N`` delays are shift registers (``~2N`` states).
+    def implementation(self) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, int]:
+        """Causal filters of the ring-buffer implementation.
 
-        For analysis and export only; the simulator implements them as ring buffers.
+        ``d_hat = a^N (n_q/d_q) d_hat(k - D_q) + (1 - a^N) (n_h/d_h) w(k - D_h)`` with
+        ``D_q = N - adv_q`` and ``D_h = N - m - adv_h``; returns
+        ``(n_q, d_q, D_q, n_h, d_h, D_h)``, polynomials in ``z^-1`` with ``d[0] = 1``.
+        """
+        one = (np.array([1.0]), np.array([1.0]))
+        n_q, d_q = one if self.q is None else self.q.delayed_causal()
+        n_h, d_h = one if self.numerator is None else self.numerator.delayed_causal()
+        return (n_q / d_q[0], d_q / d_q[0], self.period - self.advance_q,
+                n_h / d_h[0], d_h / d_h[0], self.period - self.rel_degree - self.advance_h)
+
+    def to_ss(self, dt: float) -> control.StateSpace:
+        """A causal realisation: one rational function in ``z^-1`` of order about
+        ``N + advance`` in controllable canonical form.
+
+        For analysis and export only; the simulator implements it as ring buffers.
         """
         aN, N, m = self.alpha_n, self.period, self.rel_degree
         if self.form == "as_printed":
@@ -124,18 +162,20 @@ class RdobQ:
             den = np.zeros(N + 1)
             den[0], den[N] = 1.0, -aN
             return _tf_z_inverse(num, den, dt)
-        adv = self.advance
-        # Q = (1-a^N) z^-(N-m-a) n(z^-1) / (d(z^-1) - a^N z^-(N-a) n(z^-1)), with
-        # n/d = z^-a q the causal part of the zero-phase filter: one rational function
-        # of order N + a + deg d, realised in controllable canonical form.
-        n_q, d_q = (np.array([1.0]), np.array([1.0])) if self.q is None else self.q.delayed_causal()
-        size = max(N - m - adv + n_q.size, N - adv + n_q.size, d_q.size)
-        num = np.zeros(size)
-        num[N - m - adv : N - m - adv + n_q.size] = (1 - aN) * n_q
-        den = np.zeros(size)
-        den[: d_q.size] = d_q
-        den[N - adv : N - adv + n_q.size] -= aN * n_q
-        return _tf_z_inverse(num, den, dt)
+        n_q, d_q, D_q, n_h, d_h, D_h = self.implementation()
+        # Q = (1-a^N) z^-D_h (n_h/d_h) / (1 - a^N z^-D_q n_q/d_q)
+        #   = (1-a^N) z^-D_h n_h d_q / (d_h (d_q - a^N z^-D_q n_q)); d_h cancels when h is q.
+        den_comb = np.zeros(max(d_q.size, D_q + n_q.size))
+        den_comb[: d_q.size] = d_q
+        den_comb[D_q : D_q + n_q.size] -= aN * n_q
+        if self.h is None or self.h is self.q:
+            num_core, den = n_h, den_comb
+        else:
+            num_core, den = np.convolve(n_h, d_q), np.convolve(d_h, den_comb)
+        num = np.zeros(D_h + num_core.size)
+        num[D_h:] = (1 - aN) * num_core
+        size = max(num.size, den.size)
+        return _tf_z_inverse(np.pad(num, (0, size - num.size)), np.pad(den, (0, size - den.size)), dt)
 
 
 def _tf_z_inverse(num: np.ndarray, den: np.ndarray, dt: float) -> control.StateSpace:
@@ -159,9 +199,10 @@ def rdob_q_filter(
     *,
     q: ZeroPhaseFilter | None = None,
     form: Literal["corrected", "as_printed"] = "corrected",
+    h: ZeroPhaseFilter | None = None,
 ) -> RdobQ:
     """Eq. (36): the enhanced RDOB's Q filter (see :class:`RdobQ`)."""
-    return RdobQ(alpha, period, rel_degree, q, form)
+    return RdobQ(alpha, period, rel_degree, q, form, h)
 
 
 def relative_degree(plant: control.StateSpace) -> int:
@@ -242,12 +283,20 @@ class DisturbanceObserver:
         return f[(f > 0) & (f <= 0.5 / dt)]
 
     def equivalent_controller(self, controller: control.StateSpace) -> control.StateSpace:
-        """Eq. (29) / (34) in state space: ``C_eq = (C + Q P_n^-1) / (1 - z^-m Q)``."""
+        """Eq. (29) / (34) in state space, ``C_eq = (C + Q P_n^-1) / (1 - z^-m Q)``.
+
+        Realised as the structure of Fig. 9 (``u = C e - d_hat``,
+        ``d_hat = Q (P_n^-1 (-e) - z^-m u)``) so that ``Q``'s ``~N`` states appear once.
+        """
         dt = controller.dt
-        Q = self.q_filter.to_ss(dt)
-        X = control.parallel(controller, series(self.inverse, Q))
-        Y = series(pure_delay(self.rel_degree, dt), Q)
-        return series(X, control.feedback(gain(1.0, dt), Y, sign=1))
+        c = control.ss(controller, inputs="e", outputs="uc")
+        inv = control.ss(self.inverse, inputs="e", outputs="pe")
+        q = control.ss(self.q_filter.to_ss(dt), inputs="w", outputs="dh")
+        delay = control.ss(pure_delay(self.rel_degree, dt), inputs="u", outputs="ud")
+        u = control.summing_junction(["uc", "-dh"], "u", dt=dt)
+        w = control.summing_junction(["-pe", "-ud"], "w", dt=dt)
+        sys = control.interconnect([c, inv, q, delay, u, w], inputs="e", outputs="u", check_unused=False)
+        return control.ss(sys.A, sys.B, sys.C, sys.D, dt)
 
 
 def equivalent_controller_response(

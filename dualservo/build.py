@@ -55,7 +55,7 @@ def _modes(specs) -> tuple[Mode, ...]:
 
 
 def _notches(specs) -> tuple[NotchSpec, ...]:
-    return tuple(NotchSpec(n.freq_hz, n.zeta_zero, n.zeta_pole) for n in specs)
+    return tuple(NotchSpec(n.freq_hz, n.zeta_zero, n.zeta_pole, n.pole_freq_hz) for n in specs)
 
 
 def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float, key: str) -> DisturbanceObserver:

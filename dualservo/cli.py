@@ -7,6 +7,7 @@ constraint holds, 1 when a constraint does not hold, 2 for bad input.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -21,8 +22,10 @@ def _problems(paths: list[str]) -> list[Path]:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from dualservo.pipeline import run_problem, write_index
+    from validation.stability import StabilityCache
 
     out = Path(args.out)
+    cache = StabilityCache()
     status = 0
     rows = []
     paths = _problems(args.problems)
@@ -32,7 +35,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for path in paths:
         if not args.quiet:
             print(f"running {path} ...", file=sys.stderr, flush=True)
-        outcome = run_problem(path, out, jobs=args.jobs, progress=not args.quiet)
+        outcome = run_problem(path, out, jobs=args.jobs, progress=not args.quiet, cache=cache)
         for line in outcome.errors:
             print(line, file=sys.stderr)
         status = max(status, outcome.status)
@@ -81,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     run = sub.add_parser("run", help="run design problems and write their reports")
     run.add_argument("problems", nargs="*", help="problem files (default: problems/*.toml)")
     run.add_argument("--out", default="reports", help="output folder (default: reports/)")
-    run.add_argument("--jobs", type=int, default=1, help="parallel workers for plant sweeps")
+    run.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (default: all cores)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
     run.set_defaults(func=_cmd_run)
     check = sub.add_parser("check", help="validate problem files without running them")

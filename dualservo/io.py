@@ -114,12 +114,12 @@ def write_set(directory: Path, files: Mapping[str, bytes]) -> None:
     try:
         for name, data in files.items():
             fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=directory)
+            staged.append((tmp, directory / name))
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
             os.chmod(tmp, _umask_mode())
-            staged.append((tmp, directory / name))
         with deferred_interrupt():
             for tmp, final in staged:
                 os.replace(tmp, final)

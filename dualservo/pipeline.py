@@ -55,7 +55,7 @@ def as_written_problem(problem: Problem, path: str) -> Problem:
     return parse_problem(data, path)
 
 
-def _seed_reproduction(built: Built, path: str, timings: dict) -> tuple[dict, str, list[dict]]:
+def _seed_reproduction(built: Built, path: str, timings: dict, *, jobs: int, cache) -> tuple[dict, str, list[dict]]:
     from validation.seed_report import render_seed_report
     from validation.seed_study import seed_study
 
@@ -67,7 +67,7 @@ def _seed_reproduction(built: Built, path: str, timings: dict) -> tuple[dict, st
         except ProblemError as exc:
             aw_err = "The as-written design could not be built: " + "; ".join(f"{k}: {r}" for k, r in exc.errors)
     t = time.perf_counter()
-    study = seed_study(built, aw_built, aw_err)
+    study = seed_study(built, aw_built, aw_err, jobs=jobs, cache=cache)
     timings["design"] = time.perf_counter() - t
     candidates = []
     summary = []
@@ -111,7 +111,7 @@ def _no_metrics() -> dict:
     )
 
 
-def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False) -> Outcome:
+def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False, cache=None) -> Outcome:
     """Run one problem file; on bad input nothing of it is written."""
     t0 = time.perf_counter()
     name = Path(path).stem
@@ -123,11 +123,11 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     timings: dict[str, float] = {}
     try:
         if problem.kind == "seed_reproduction":
-            result, html_text, summary = _seed_reproduction(built, str(path), timings)
+            result, html_text, summary = _seed_reproduction(built, str(path), timings, jobs=jobs, cache=cache)
         else:
             from dualservo.studies import run_study
 
-            result, html_text, summary = run_study(built, str(path), timings, jobs=jobs, progress=progress)
+            result, html_text, summary = run_study(built, str(path), timings, jobs=jobs, progress=progress, cache=cache)
     except ProblemError as exc:
         return Outcome(str(path), name, 2, exc.lines())
     timings.setdefault("design", 0.0)

@@ -109,11 +109,13 @@ class PlantSetSpec(_Strict):
 
 
 class NotchParams(_Strict):
-    """``(s^2 + 2 zeta_zero w s + w^2)/(s^2 + 2 zeta_pole w s + w^2)``, Tustin, prewarped."""
+    """Second-order section, unit static gain, Tustin prewarped at ``freq_hz``:
+    ``(s^2 + 2 zeta_zero w_z s + w_z^2)/(s^2 + 2 zeta_pole w_p s + w_p^2)`` scaled by ``w_p^2/w_z^2``."""
 
-    freq_hz: PositiveFloat = Field(description="centre frequency [Hz], below Nyquist")
+    freq_hz: PositiveFloat = Field(description="zero (centre) frequency w_z/2pi [Hz], below Nyquist")
     zeta_zero: NonNegFloat = Field(description="zero damping [-]")
     zeta_pole: PositiveFloat = Field(description="pole damping [-]")
+    pole_freq_hz: PositiveFloat | None = Field(None, description="pole frequency w_p/2pi [Hz]; default freq_hz (a notch)")
 
 
 class LtrSpec(_Strict):
@@ -183,6 +185,33 @@ class DesignSpec(_Strict):
     pzt_rdob: RdobSpec | None = None
 
 
+class ValidationSpec(_Strict):
+    """Time-domain judgement by the benchmark's protocol (``hdd_benchmark.md``)."""
+
+    revolutions: Annotated[int, Field(ge=1)] = Field(1000, description="simulated revolutions [-]")
+    seed: int = Field(1, description="seed of the disturbance realisation (numpy SeedSequence) [-]")
+    sources: list[Literal["sensor_noise", "force", "flutter", "rro"]] = Field(
+        ["sensor_noise", "force", "flutter", "rro"], description="disturbance sources switched on"
+    )
+    sensor_noise_sigma_track: NonNegFloat = Field(0.015, description="sensor noise sigma [track]")
+    force_sigma_A: NonNegFloat = Field(1.0e-4, description="force disturbance sigma at the input rate [A]")
+    flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the nine flutter amplitudes [-]")
+    rro_scale: NonNegFloat = Field(1.0, description="multiplier on the RRO sinusoids and sequence [-]")
+    stroke_limit_track: PositiveFloat = Field(0.197, description="PZT stroke limit (50 nm at 254 nm pitch) [track]")
+    saturate: bool = Field(True, description="saturate the PZT drive at the stroke limit")
+    spectrum_max_hz: PositiveFloat = Field(2000.0, description="upper end of the PES spectra in the report [Hz]")
+
+
+class ConstraintSpec(_Strict):
+    """A constraint every candidate must satisfy (CONTRACT names)."""
+
+    name: Literal[
+        "robust_stability", "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct", "peak_sensitivity_db",
+        "waterbed_amplification_db", "pzt_low_band_share", "mismatch_bound",
+    ] = Field(description="constraint name (CONTRACT: result.json)")
+    limit: float = Field(description="upper limit, in the unit of the name")
+
+
 class CandidateSpec(_Strict):
     """A controller configuration to judge: stages and which RDOBs are on."""
 
@@ -206,6 +235,8 @@ class Problem(_Strict):
     plant_set: PlantSetSpec = Field(default_factory=PlantSetSpec)
     design: DesignSpec = Field(default_factory=DesignSpec)
     candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(description="at least one, exactly one baseline")
+    validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
+    constraints: list[ConstraintSpec] = Field(default_factory=list, description="checked on every candidate")
     as_written: dict[str, bool | int | float | str | list] = Field(
         default_factory=dict,
         description="seed_reproduction: dotted keys and the report's literal values, for the as-written comparison",
@@ -221,6 +252,10 @@ class Problem(_Strict):
             raise ValueError(f"candidate names must be unique, got {names}")
         if sum(c.role == "baseline" for c in self.candidates) != 1:
             raise ValueError("exactly one candidate must have role = 'baseline'")
+        if self.kind in ("validation", "redesign") and self.validation is None:
+            raise ValueError(f"a {self.kind} problem needs a [validation] section")
+        if len(set(c.name for c in self.constraints)) != len(self.constraints):
+            raise ValueError("each constraint name may appear once")
         return self
 
 
@@ -253,8 +288,10 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
         if d is None:
             continue
         for i, n in enumerate(d.notches):
-            if n.freq_hz >= nyq:
-                errors.append((f"{name}.notches[{i}].freq_hz", f"{n.freq_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
+            for key in ("freq_hz", "pole_freq_hz"):
+                v = getattr(n, key)
+                if v is not None and v >= nyq:
+                    errors.append((f"{name}.notches[{i}].{key}", f"{v} Hz is not below Nyquist {nyq:.1f} Hz"))
     return errors
 
 
@@ -276,9 +313,15 @@ def parse_problem(data: dict, path: str = "<problem>") -> Problem:
     return problem
 
 
-def load_problem(path: str | Path) -> Problem:
-    """Read and validate a problem file."""
-    path = Path(path)
+def _merge(base: dict, over: dict) -> dict:
+    """Tables merge key by key; any other value (arrays included) replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     try:
         text = path.read_bytes().decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -287,4 +330,25 @@ def load_problem(path: str | Path) -> Problem:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(str(path), [("(file)", f"malformed TOML: {exc}")]) from None
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ProblemError(str(path), [("extends", "must be the file name of a problem to start from")])
+    base_path = (path.parent / base).resolve()
+    if base_path in seen or len(seen) > 8:
+        raise ProblemError(str(path), [("extends", f"circular or too deep: {base}")])
+    if not base_path.is_file():
+        raise ProblemError(str(path), [("extends", f"no such problem file: {base}")])
+    return _merge(_read_toml(base_path, seen + (base_path,)), data)
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file.
+
+    ``extends = "other.toml"`` starts from another problem (relative path): its tables
+    are merged key by key with this file's, and this file's other values replace its.
+    """
+    path = Path(path)
+    data = _read_toml(path, (path.resolve(),))
     return parse_problem(data, str(path))

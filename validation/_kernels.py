@@ -66,42 +66,52 @@ def _plant_update(A, B, x, u, tmp, nc):
 
 
 @njit(cache=True, fastmath=False)
-def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, N, m, adv, nq, dq, hw, hv, hd, dhat, a_tmp, nc):
+def _iir(k, x_hist, y_hist, num, den, delay, nc, out):
+    """out[c] = (num/den)(x delayed by ``delay``) at step k; x_hist holds x, y_hist the output.
+
+    Ring buffers: x_hist (len >= delay + len(num)), y_hist (len >= len(den)).
+    """
+    Lx = x_hist.shape[0]
+    Ly = y_hist.shape[0]
+    for c in range(nc):
+        out[c] = 0.0
+    for j in range(num.shape[0]):
+        jj = (k - delay - j) % Lx
+        g = num[j]
+        for c in range(nc):
+            out[c] += g * x_hist[jj, c]
+    for i in range(1, den.shape[0]):
+        ii = (k - i) % Ly
+        g = den[i]
+        for c in range(nc):
+            out[c] -= g * y_hist[ii, c]
+    ik = k % Ly
+    for c in range(nc):
+        y_hist[ik, c] = out[c]
+
+
+@njit(cache=True, fastmath=False)
+def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh, dh, Dh,
+               hw, hd, yq, yh, sq, sh, dhat, a_tmp, nc):
     """Disturbance estimate d_hat[k] of one RDOB for all cases.
 
-    w = P_n^-1 y_hat - z^-m u;  v = aN z^-(N-adv) d_hat + (1 - aN) z^-(N-m-adv) w;
-    d_hat = (nq / dq) v. Ring buffers: hw (len >= N-m-adv+1), hv (len nq), hd (len >= N-adv+1),
-    u_hist (len m+1, the applied input).
+    w = P_n^-1 y_hat - z^-m u;  d_hat = aN (nq/dq) z^-Dq d_hat + (1 - aN) (nh/dh) z^-Dh w.
+    hw, hd: ring buffers of w and d_hat (the z^-N delays); yq, yh: output histories of
+    the two filters; u_hist: the applied input (len m + 1).
     """
     _ss_out(Ci, Di, xi, yhat, a_tmp, nc)
     _ss_update(Ai, Bi, xi, yhat, tmpi, nc)
     Lw = hw.shape[0]
-    Lv = hv.shape[0]
-    Ld = hd.shape[0]
     Lu = u_hist.shape[0]
     iw = k % Lw
     iu_m = (k - m) % Lu
     for c in range(nc):
         hw[iw, c] = a_tmp[c] - u_hist[iu_m, c]
-    iv = k % Lv
-    iw_d = (k - (N - m - adv)) % Lw
-    id_d = (k - (N - adv)) % Ld
+    _iir(k, hd, yq, nq, dq, Dq, nc, sq)
+    _iir(k, hw, yh, nh, dh, Dh, nc, sh)
+    idk = k % hd.shape[0]
     for c in range(nc):
-        hv[iv, c] = aN * hd[id_d, c] + (1.0 - aN) * hw[iw_d, c]
-    for c in range(nc):
-        dhat[c] = 0.0
-    for j in range(nq.shape[0]):
-        jj = (k - j) % Lv
-        g = nq[j]
-        for c in range(nc):
-            dhat[c] += g * hv[jj, c]
-    for i in range(1, dq.shape[0]):
-        ii = (k - i) % Ld
-        g = dq[i]
-        for c in range(nc):
-            dhat[c] -= g * hd[ii, c]
-    idk = k % Ld
-    for c in range(nc):
+        dhat[c] = aN * sq[c] + (1.0 - aN) * sh[c]
         hd[idk, c] = dhat[c]
 
 
@@ -110,8 +120,8 @@ def _run_chunk(
     d_force, d_out, d_noise,
     Av, Bv, Cv, Am, Bm, Cm, has_pzt,
     Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
-    v_on, Aiv, Biv, Civ, Div, v_aN, v_N, v_m, v_adv, v_nq, v_dq, v_lw, v_ld,
-    m_on, Aim, Bim, Cim, Dim, m_aN, m_N, m_m, m_adv, m_nq, m_dq, m_lw, m_ld,
+    v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+    m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
     u_lim, k0, n_sec, saturate,
     sec_sum, sec_sq, stats, rec_on, rec_pes, rec_ym, rec_uv, rec_um,
 ):
@@ -124,8 +134,11 @@ def _run_chunk(
     xph = np.zeros((Aph.shape[0], nc)); tph = np.zeros_like(xph)
     xiv = np.zeros((Aiv.shape[0], nc)); tiv = np.zeros_like(xiv)
     xim = np.zeros((Aim.shape[0], nc)); tim = np.zeros_like(xim)
-    hwv = np.zeros((v_lw, nc)); hvv = np.zeros((v_nq.shape[0], nc)); hdv = np.zeros((v_ld, nc))
-    hwm = np.zeros((m_lw, nc)); hvm = np.zeros((m_nq.shape[0], nc)); hdm = np.zeros((m_ld, nc))
+    hwv = np.zeros((v_Dh + v_nh.shape[0], nc)); hdv = np.zeros((v_Dq + v_nq.shape[0], nc))
+    yqv = np.zeros((v_dq.shape[0], nc)); yhv = np.zeros((v_dh.shape[0], nc))
+    hwm = np.zeros((m_Dh + m_nh.shape[0], nc)); hdm = np.zeros((m_Dq + m_nq.shape[0], nc))
+    yqm = np.zeros((m_dq.shape[0], nc)); yhm = np.zeros((m_dh.shape[0], nc))
+    sq = np.zeros(nc); sh = np.zeros(nc)
     uvh = np.zeros((v_m + 1, nc)); umh = np.zeros((m_m + 1, nc))
     yv = np.zeros(nc); ym = np.zeros(nc); e = np.zeros(nc); ev = np.zeros(nc); neg = np.zeros(nc)
     uv = np.zeros(nc); um = np.zeros(nc); uv_tot = np.zeros(nc); ymh = np.zeros(nc)
@@ -145,8 +158,8 @@ def _run_chunk(
             if m_on:
                 for c in range(nc):
                     neg[c] = -e[c]
-                _rdob_step(k, neg, umh, Aim, Bim, Cim, Dim, xim, tim, m_aN, m_N, m_m, m_adv, m_nq, m_dq,
-                           hwm, hvm, hdm, dm, atmp, nc)
+                _rdob_step(k, neg, umh, Aim, Bim, Cim, Dim, xim, tim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh,
+                           m_Dh, hwm, hdm, yqm, yhm, sq, sh, dm, atmp, nc)
                 for c in range(nc):
                     um[c] -= dm[c]
             for c in range(nc):
@@ -169,8 +182,8 @@ def _run_chunk(
         if v_on:
             for c in range(nc):
                 neg[c] = -ev[c]
-            _rdob_step(k, neg, uvh, Aiv, Biv, Civ, Div, xiv, tiv, v_aN, v_N, v_m, v_adv, v_nq, v_dq,
-                       hwv, hvv, hdv, dv, atmp, nc)
+            _rdob_step(k, neg, uvh, Aiv, Biv, Civ, Div, xiv, tiv, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+                       hwv, hdv, yqv, yhv, sq, sh, dv, atmp, nc)
             for c in range(nc):
                 uv[c] -= dv[c]
         iu = k % uvh.shape[0]
@@ -212,8 +225,8 @@ def simulate_chunks(
     d_force, d_out, d_noise,
     Av, Bv, Cv, Am, Bm, Cm, has_pzt,
     Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
-    v_on, Aiv, Biv, Civ, Div, v_aN, v_N, v_m, v_adv, v_nq, v_dq, v_lw, v_ld,
-    m_on, Aim, Bim, Cim, Dim, m_aN, m_N, m_m, m_adv, m_nq, m_dq, m_lw, m_ld,
+    v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+    m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
     u_lim, k0, n_sec, saturate, sec_sum, sec_sq, stats, n_rec, rec_pes, rec_ym, rec_uv, rec_um,
 ):
     """Run the cases split into ``n_chunks`` contiguous chunks in parallel.
@@ -231,8 +244,8 @@ def simulate_chunks(
             np.ascontiguousarray(Am[:, :, a:b]), np.ascontiguousarray(Bm[:, a:b]), np.ascontiguousarray(Cm[:, a:b]),
             has_pzt,
             Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
-            v_on, Aiv, Biv, Civ, Div, v_aN, v_N, v_m, v_adv, v_nq, v_dq, v_lw, v_ld,
-            m_on, Aim, Bim, Cim, Dim, m_aN, m_N, m_m, m_adv, m_nq, m_dq, m_lw, m_ld,
+            v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+            m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
             u_lim, k0, n_sec, saturate,
             sec_sum[:, a:b], sec_sq[:, a:b], stats[:, a:b], rec_on,
             rec_pes, rec_ym, rec_uv, rec_um,

@@ -71,21 +71,14 @@ def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np
 
 def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> tuple:
     if dob is None:
-        z = np.zeros((1, 1))
-        return (False, z, np.zeros(1), np.zeros(1), 0.0, 0.0, 1, 1, 0, np.ones(1), np.ones(1), 2, 2)
+        one = np.ones(1)
+        return (False, np.zeros((1, 1)), np.zeros(1), np.zeros(1), 0.0, 0.0, 1, one, one, 1, one, one, 0)
     A, B, C, D = _siso(dob.inverse)
     q = dob.q_filter
     if q.form != "corrected":
         raise ValueError("the simulator implements the Q filter that satisfies identity (28)")
-    if q.q is None:
-        nq, dq = np.ones(1), np.ones(1)
-    else:
-        nq, dq = q.q.delayed_causal()
-        nq, dq = nq / dq[0], dq / dq[0]
-    N, m, adv = q.period, q.rel_degree, q.advance
-    lw = N - m - adv + 1
-    ld = max(N - adv, dq.size) + 1
-    return (True, A, B, C, D, q.alpha_n, N, m, adv, np.ascontiguousarray(nq), np.ascontiguousarray(dq), lw, ld)
+    nq, dq, Dq, nh, dh, Dh = (np.ascontiguousarray(x) if isinstance(x, np.ndarray) else x for x in q.implementation())
+    return (True, A, B, C, D, q.alpha_n, q.rel_degree, nq, dq, Dq, nh, dh, Dh)
 
 
 def simulate(

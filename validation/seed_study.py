@@ -11,7 +11,7 @@ from design.margins import Margins
 from design.plants import discretize
 from dualservo.build import Built
 from validation.reproduction import SeedCheck, figure_data, seed_checks, sensitivity_grid, table2_margins
-from validation.stability import CaseStability, case_stability
+from validation.stability import CaseStability, case_stability, stability_sweep
 
 __all__ = ["LoopMargins", "SeedStudy", "seed_study", "candidate_margins"]
 
@@ -46,7 +46,7 @@ def candidate_margins(built: Built) -> dict[str, LoopMargins]:
     return out
 
 
-def seed_study(built: Built, as_written: Built | None, as_written_error: str = "") -> SeedStudy:
+def seed_study(built: Built, as_written: Built | None, as_written_error: str = "", *, jobs: int = 1, cache=None) -> SeedStudy:
     base = built.candidates[built.baseline_name]
     mv, mm = table2_margins(base, built.vcm_plant, built.pzt_plant)
     p = built.problem
@@ -65,7 +65,7 @@ def seed_study(built: Built, as_written: Built | None, as_written_error: str = "
         bare = type(aw_base)(aw_base.dt, aw_base.vcm, aw_base.pzt, aw_base.pm_hat, name="as_written")
         aw_stab = case_stability(bare, as_written.cases[0], as_written.dt)
     stability = {
-        name: tuple(case_stability(d, case, built.dt) for case in built.cases) for name, d in built.candidates.items()
+        name: stability_sweep(d, built.cases, built.dt, jobs=jobs, cache=cache) for name, d in built.candidates.items()
     }
     f = sensitivity_grid(built.dt, p.timing.sectors)
     figs = figure_data(base, built.vcm_plant, built.pzt_plant, built.vcm_nominal, f_hz=f, period=p.timing.sectors)

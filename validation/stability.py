@@ -7,15 +7,18 @@ be formed or evaluated is reported as unstable with the reason, never skipped.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
+from joblib import Parallel, delayed
+from threadpoolctl import threadpool_limits
 
 from design.dualstage import DualStageDesign
 from design.plants import PlantCase, discretize
 
-__all__ = ["CaseStability", "case_stability", "spectral_radius"]
+__all__ = ["CaseStability", "case_stability", "spectral_radius", "StabilityCache", "stability_sweep"]
 
 
 @dataclass(frozen=True)
@@ -51,3 +54,63 @@ def case_stability(design: DualStageDesign, case: PlantCase, dt: float) -> CaseS
         return CaseStability(case.label, spectral_radius(A), A.shape[0])
     except (ValueError, np.linalg.LinAlgError) as exc:
         return CaseStability(case.label, float("inf"), 0, f"closed loop could not be formed: {exc}")
+
+
+def _fingerprint(design: DualStageDesign) -> str:
+    """A digest of everything that sets the closed loop apart from the plant."""
+    h = hashlib.sha1()
+    systems = [design.vcm_controller()]
+    if design.dual_stage:
+        systems += [design.pzt_controller(), design.pm_hat]
+    for sys in systems:
+        for m in (sys.A, sys.B, sys.C, sys.D):
+            h.update(np.ascontiguousarray(np.asarray(m, float)).tobytes())
+    return h.hexdigest()
+
+
+class StabilityCache:
+    """Spectral radii already computed in this run, by (design digest, plant case).
+
+    Problems that share candidates and plant sets (the two seed_cases problems) then
+    pay for the eigenvalues once.
+    """
+
+    def __init__(self) -> None:
+        self._store: dict[tuple, CaseStability] = {}
+
+    def get(self, key: tuple) -> CaseStability | None:
+        return self._store.get(key)
+
+    def put(self, key: tuple, value: CaseStability) -> None:
+        self._store[key] = value
+
+
+def _one(design: DualStageDesign, case: PlantCase, dt: float) -> CaseStability:
+    with threadpool_limits(1):
+        return case_stability(design, case, dt)
+
+
+def stability_sweep(
+    design: DualStageDesign,
+    cases: tuple[PlantCase, ...],
+    dt: float,
+    *,
+    jobs: int = 1,
+    cache: StabilityCache | None = None,
+) -> tuple[CaseStability, ...]:
+    """Spectral radius on every case, in parallel processes with one BLAS thread each."""
+    digest = _fingerprint(design)
+    keys = [(digest, c.vcm, c.pzt if design.dual_stage else None, dt) for c in cases]
+    out: list[CaseStability | None] = [cache.get(k) if cache is not None else None for k in keys]
+    todo = [i for i, v in enumerate(out) if v is None]
+    if todo:
+        if jobs > 1 and len(todo) > 1:
+            res = Parallel(n_jobs=jobs)(delayed(_one)(design, cases[i], dt) for i in todo)
+        else:
+            res = [_one(design, cases[i], dt) for i in todo]
+        for i, r in zip(todo, res):
+            r = CaseStability(cases[i].label, r.spectral_radius, r.states, r.note)
+            out[i] = r
+            if cache is not None:
+                cache.put(keys[i], r)
+    return tuple(CaseStability(c.label, o.spectral_radius, o.states, o.note) for c, o in zip(cases, out))

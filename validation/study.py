@@ -1,0 +1,144 @@
+"""Judge every candidate of a problem on every plant of its set with one disturbance
+realisation: closed-loop stability, time simulation, benchmark metrics, PES spectra,
+constraints."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from design.dualstage import DualStageDesign
+from design.plants import PlantCase, discretize
+from validation.disturbances import NSS_FLUTTER, DisturbanceModel, Disturbances, FlutterMode, generate
+from validation.engine import SimulationResult, simulate
+from validation.metrics import PesMetrics, case_metrics, worst_case
+from validation.stability import CaseStability, StabilityCache, stability_sweep
+
+__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra"]
+
+
+@dataclass(frozen=True)
+class Spectra:
+    """Amplitude spectra [%TP rms per bin] of the nominal PES, split into RPE and NRPE."""
+
+    f_hz: np.ndarray
+    pes: np.ndarray
+    rpe: np.ndarray
+    nrpe: np.ndarray
+
+
+@dataclass
+class CandidateEvaluation:
+    name: str
+    stability: tuple[CaseStability, ...]
+    metrics: dict[str, PesMetrics] = field(default_factory=dict)
+    nominal: PesMetrics | None = None
+    worst: PesMetrics | None = None
+    spectra: Spectra | None = None
+    recorded: dict[str, np.ndarray] = field(default_factory=dict)
+    sim_seconds: float = 0.0
+    samples: int = 0
+
+    @property
+    def stable(self) -> bool:
+        return all(s.stable for s in self.stability)
+
+    @property
+    def max_spectral_radius(self) -> float:
+        return max(s.spectral_radius for s in self.stability)
+
+    @property
+    def unstable_cases(self) -> list[str]:
+        return [s.label for s in self.stability if not s.stable]
+
+
+def disturbance_model(spec) -> DisturbanceModel:
+    """The benchmark's disturbances as a problem's ``[validation]`` section sets them."""
+    flutter = tuple(FlutterMode(m.freq_hz, m.damping, m.peak_track * spec.flutter_scale) for m in NSS_FLUTTER)
+    return DisturbanceModel(
+        sources=tuple(spec.sources),
+        seed=spec.seed,
+        sensor_noise_sigma_track=spec.sensor_noise_sigma_track,
+        force_sigma_A=spec.force_sigma_A,
+        flutter=flutter,
+        rro_amplitudes_track=tuple(a * spec.rro_scale for a in (0.15, 0.03, 0.006)),
+        rro_sequence_scale=spec.rro_scale,
+    )
+
+
+def pes_spectra(pes: np.ndarray, dt: float, period: int, *, blocks: int = 64) -> Spectra:
+    """Averaged amplitude spectra with a block length a multiple of the period so
+    every harmonic of the rotation falls on a bin; RPE is the spectrum of the mean
+    revolution repeated, NRPE of the remainder."""
+    R = pes.size // period
+    rev = pes[: R * period].reshape(R, period)
+    rpe = np.tile(rev.mean(axis=0), R)
+    nrpe = pes[: R * period] - rpe
+    nblk = period * max(1, min(blocks, R))
+    m = (R * period) // nblk
+
+    def amp(x: np.ndarray) -> np.ndarray:
+        X = np.fft.rfft(x[: m * nblk].reshape(m, nblk), axis=1) / nblk
+        a = np.sqrt(np.mean(np.abs(X) ** 2, axis=0))
+        a[1:] *= np.sqrt(2)
+        return 100 * a
+
+    f = np.fft.rfftfreq(nblk, dt)
+    return Spectra(f, amp(pes[: R * period]), amp(rpe), amp(nrpe))
+
+
+def evaluate_candidate(
+    name: str,
+    design: DualStageDesign,
+    cases: tuple[PlantCase, ...],
+    dist: Disturbances,
+    *,
+    period: int,
+    stroke_limit_track: float,
+    saturate: bool,
+    jobs: int = 1,
+    cache: StabilityCache | None = None,
+) -> CandidateEvaluation:
+    """Stability on every case, then simulation of the stable ones."""
+    dt = dist.dt
+    stab = stability_sweep(design, cases, dt, jobs=jobs, cache=cache)
+    ev = CandidateEvaluation(name, stab)
+    stable_cases = [c for c, s in zip(cases, stab) if s.stable]
+    if not stable_cases:
+        return ev
+    t = time.perf_counter()
+    sim: SimulationResult = simulate(
+        design, stable_cases, dist, period=period, stroke_limit_track=stroke_limit_track, saturate=saturate,
+        record=1, chunks=2,
+    )
+    ev.sim_seconds = time.perf_counter() - t
+    ev.samples = len(stable_cases) * dist.n
+    ms = case_metrics(sim)
+    for c, m, div in zip(stable_cases, ms, sim.diverged):
+        if div:
+            # Stable by its eigenvalues but numerically divergent: report, never average in.
+            ev.stability = tuple(
+                CaseStability(s.label, float("inf"), s.states, "diverged in simulation") if s.label == c.label else s
+                for s in ev.stability
+            )
+        else:
+            ev.metrics[c.label] = m
+    if cases[0].label in ev.metrics:
+        ev.nominal = ev.metrics[cases[0].label]
+        ev.recorded = sim.recorded
+        ev.spectra = pes_spectra(sim.recorded["pes"][0], dt, period)
+    if ev.metrics:
+        ev.worst = worst_case(list(ev.metrics.values()))
+    return ev
+
+
+def nominal_plants(cases: tuple[PlantCase, ...], dt: float):
+    """Discrete nominal VCM and PZT plants (the first case)."""
+    c = cases[0]
+    return discretize(c.vcm, dt), (None if c.pzt is None else discretize(c.pzt, dt))
+
+
+def make_disturbances(spec, dt: float, period: int) -> Disturbances:
+    return generate(disturbance_model(spec), dt, spec.revolutions * period, period=period)
