@@ -28,17 +28,22 @@ CLOSED_LOOP_OUTPUTS = ("pes_track", "pzt_displacement_track", "vcm_input_A", "pz
 @dataclass(frozen=True)
 class LoopController:
     """One actuator's feedback controller from ``e`` to ``u``:
-    ``C = k * N(z) * D(z) * G_LQG(z)`` with ``D`` the desired dynamics of the DPM
-    (integrator (11) for the VCM, lag for the PZT) and ``N`` the notch bank."""
+    ``C = k * H(z) * N(z) * D(z) * G_LQG(z)`` with ``D`` the desired dynamics of the DPM
+    (integrator (11) for the VCM, lag for the PZT), ``N`` the notch bank and ``H`` an
+    optional shaping filter (the PZT's resonance inverse)."""
 
     ltr: LtrDesign
     desired: control.StateSpace
     loop_gain: float
     notches: tuple[NotchSpec, ...] = ()
+    shaping: control.StateSpace | None = None
 
     def ss(self) -> control.StateSpace:
         dt = self.desired.dt
-        return series(self.ltr.controller, self.desired, notch_bank(self.notches, dt), gain(self.loop_gain, dt))
+        blocks = [self.ltr.controller, self.desired, notch_bank(self.notches, dt)]
+        if self.shaping is not None:
+            blocks.append(self.shaping)
+        return series(*blocks, gain(self.loop_gain, dt))
 
 
 @dataclass(frozen=True)

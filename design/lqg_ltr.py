@@ -157,14 +157,18 @@ def lqg_controller(
     F: np.ndarray,
     K: np.ndarray,
     *,
-    form: Literal["filter", "predictor"] = "filter",
+    form: Literal["filter", "predictor", "eq25"] = "filter",
 ) -> control.StateSpace:
     """The LQG controller from ``y`` to ``-u`` (so that ``u = G_LQG e`` with ``e = -y``).
 
     ``form="filter"`` is eq. (21), ``G = z K (zI - (I - F C)(A - B K))^-1 F``,
     realised as ``(Phi, F, K Phi, K F)`` with ``Phi = (I - F C)(A - B K)``.
-    ``form="predictor"`` is eq. (25),
-    ``G = K (I - F C)(zI - (A - B K)(I - F C))^-1 (A - B K) F + K F``.
+
+    ``form="predictor"`` is the control of (26), ``u = -K x(k|k-1)`` with the
+    predictor ``x(k+1|k) = A x(k|k-1) + B u + A F (y - C x(k|k-1))``:
+    ``G = K (zI - A + B K + A F C)^-1 A F``. Eq. (25) as printed is not this: by the
+    push-through identity ``Y (zI - X Y)^-1 X = (zI - Y X)^-1 Y X`` it equals (21)
+    exactly (``form="eq25"`` builds it as printed, for the record).
     """
     A, B, C = (np.asarray(m, float) for m in (dpm.A, dpm.B, dpm.C))
     n = A.shape[0]
@@ -173,7 +177,10 @@ def lqg_controller(
     if form == "filter":
         Phi = I_FC @ A_BK
         return control.ss(Phi, F, K @ Phi, K @ F, dpm.dt)
-    return control.ss(A_BK @ I_FC, A_BK @ F, K @ I_FC, K @ F, dpm.dt)
+    if form == "eq25":
+        return control.ss(A_BK @ I_FC, A_BK @ F, K @ I_FC, K @ F, dpm.dt)
+    AF = A @ F
+    return control.ss(A_BK - AF @ C, AF, K, np.zeros((1, 1)), dpm.dt)
 
 
 def transmission_zeros(sys: control.StateSpace) -> np.ndarray:

@@ -16,6 +16,7 @@ import numpy as np
 import scipy.linalg as sla
 
 __all__ = [
+    "resonance_inverse",
     "Mode",
     "ModalPlant",
     "PlantCase",
@@ -213,6 +214,34 @@ def _shift(d: int, dt: float) -> control.StateSpace:
     C = np.zeros((1, d))
     C[0, -1] = 1.0
     return control.ss(A, B, C, [[0.0]], dt)
+
+
+def resonance_inverse(plant: ModalPlant, nominal_gain: float, dt: float) -> control.StateSpace:
+    """``K_m / G_zoh(z)``: the discrete filter that turns the ZOH model of a static-gain
+    actuator with resonances (eq. (2), input delay left out) into the pure gain ``K_m``.
+
+    Placed in front of the plant it cancels the modelled resonances exactly at the
+    sampling instants (a notch pair for each mode, with the plant's anti-resonances as
+    its poles).
+
+    Raises
+    ------
+    ValueError
+        If the plant is not static-gain type or its ZOH model has zeros on or outside
+        the unit circle (the inverse would be unstable).
+    """
+    if plant.rigid != "static":
+        raise ValueError("a resonance inverse needs a static-gain (PZT) plant")
+    g = discretize(replace(plant, input_delay_s=0.0, loop_gain=1.0), dt)
+    A, B, C, D = (np.asarray(m, float) for m in (g.A, g.B, g.C, g.D))
+    d = D.item()
+    if d == 0:
+        raise ValueError("the PZT model has no feedthrough; its inverse is not proper")
+    Ai = A - B @ C / d
+    rad = float(np.max(np.abs(np.linalg.eigvals(Ai)))) if Ai.size else 0.0
+    if rad >= 1:
+        raise ValueError(f"the ZOH PZT model has a zero of modulus {rad:.4g}: its inverse would be unstable")
+    return control.ss(Ai, B / d * nominal_gain, -C / d, [[nominal_gain / d]], dt)
 
 
 def nominal_vcm(

@@ -21,7 +21,15 @@ from design.filters import (
     zero_phase_product,
 )
 from design.lqg_ltr import design_plant_model, lqg_ltr
-from design.plants import ModalPlant, Mode, PlantCase, benchmark_v2_cases, nominal_pzt, nominal_vcm
+from design.plants import (
+    ModalPlant,
+    Mode,
+    PlantCase,
+    benchmark_v2_cases,
+    nominal_pzt,
+    nominal_vcm,
+    resonance_inverse,
+)
 from design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
 from dualservo.problem import Problem, ProblemError, RdobSpec
 
@@ -130,7 +138,12 @@ def _build(problem: Problem) -> Built:
             ltr_m = lqg_ltr(
                 design_plant_model(pzt_nominal, lag), mu=dm.ltr.mu, R=dm.ltr.control_weight, form=dm.ltr.form
             )
-            pzt_controller = LoopController(ltr_m, lag, dm.gain, _notches(dm.notches))
+            shaping = None
+            if dm.invert_resonances:
+                if pzt_plant is None:
+                    raise ValueError("invert_resonances needs a [plant.pzt] model")
+                shaping = resonance_inverse(pzt_plant, dm.km_track_per_V, dt)
+            pzt_controller = LoopController(ltr_m, lag, dm.gain, _notches(dm.notches), shaping)
         except (DesignError, ValueError) as exc:
             raise ProblemError("", [("design.pzt", str(exc))]) from None
 

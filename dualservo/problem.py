@@ -123,7 +123,9 @@ class LtrSpec(_Strict):
 
     mu: PositiveFloat = Field(description="measurement-noise variance mu, eq. (13) [track^2]")
     control_weight: PositiveFloat = Field(description="cheap-control weight R, eq. (17) [-]")
-    form: Literal["filter", "predictor"] = Field("filter", description="controller (21) or (25)")
+    form: Literal["filter", "predictor", "eq25"] = Field(
+        "filter", description="controller (21); the predictor control (26); or (25) as printed (equals (21))"
+    )
 
 
 class VcmDesignSpec(_Strict):
@@ -147,6 +149,9 @@ class PztDesignSpec(_Strict):
     ltr: LtrSpec = Field(default_factory=lambda: LtrSpec(mu=5e-5, control_weight=2e-4))
     gain: PositiveFloat = Field(20.0, description="gain k [-]")
     notches: list[NotchParams] = Field(default_factory=list, description="notch filters in series [-]")
+    invert_resonances: bool = Field(
+        False, description="add K_m / G_zoh(z): notches that invert the PZT model's resonances at the samples"
+    )
 
     @model_validator(mode="after")
     def _lag(self) -> "PztDesignSpec":

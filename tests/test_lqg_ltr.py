@@ -120,7 +120,7 @@ def test_filter_form_controller_matches_state_recursion():
 
 
 def test_predictor_form_matches_state_recursion():
-    """Eq. (25)-(26): u = -K x(k|k-1)."""
+    """Eq. (26): u = -K x(k|k-1), the predictor updated with A F (y - C x)."""
     dpm = design_plant_model(nominal_vcm(KV, KY, DT), integrator(DT))
     d = lqg_ltr(dpm, mu=1e8, R=1e-10, form="predictor")
     A, B, C = (np.asarray(m) for m in (dpm.A, dpm.B, dpm.C))
@@ -129,12 +129,20 @@ def test_predictor_form_matches_state_recursion():
     xbar = np.zeros(3)
     u_rec = []
     for yk in y:
-        uk = -(d.K @ (xbar + d.F[:, 0] * (yk - (C @ xbar).item()))).item()
-        # (25) is u = -K x(k|k) with the measurement update written out: K F y + K (I - F C) x(k|k-1)
+        uk = -(d.K @ xbar).item()
         u_rec.append(uk)
-        xbar = (A - B @ d.K) @ (xbar + d.F[:, 0] * (yk - (C @ xbar).item()))
+        xbar = A @ xbar + B[:, 0] * uk + A @ d.F[:, 0] * (yk - (C @ xbar).item())
     t, u_tf = control.forced_response(d.controller, U=y)
     np.testing.assert_allclose(-u_tf, u_rec, rtol=1e-9, atol=1e-12)
+
+
+def test_eq25_as_printed_equals_eq21():
+    # push-through identity: (25) as printed is the filter-form controller (21)
+    dpm = design_plant_model(nominal_vcm(KV, KY, DT), integrator(DT))
+    f = np.logspace(0, 4, 50)
+    a = freqresp(lqg_ltr(dpm, mu=1e8, R=1e-10, form="filter").controller, f)
+    b = freqresp(lqg_ltr(dpm, mu=1e8, R=1e-10, form="eq25").controller, f)
+    np.testing.assert_allclose(a, b, rtol=1e-9)
 
 
 def test_conditions_fail_on_a_nonminimum_phase_dpm():

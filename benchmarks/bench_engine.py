@@ -1,0 +1,53 @@
+"""PES samples per second of the compiled simulator against python-control's
+forced_response on the same closed loop (the dual-stage design with both RDOBs).
+
+Run: python benchmarks/bench_engine.py   (or `make bench`). Prints what it measured.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import control
+import numpy as np
+
+from design.plants import discretize
+from dualservo.build import build
+from dualservo.problem import load_problem
+from validation.disturbances import DisturbanceModel, generate
+from validation.engine import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    problem = load_problem(ROOT / "problems" / "seed_cases.toml")
+    b = build(problem)
+    d = b.candidates["dual_stage_rdob"]
+    cases = list(b.cases)
+    dist = generate(DisturbanceModel(seed=1), b.dt, 220 * 1000)
+    simulate(d, cases[:2], generate(DisturbanceModel(seed=1), b.dt, 2200), period=220)  # compile
+    t = time.perf_counter()
+    sim = simulate(d, cases, dist, period=220, chunks=2)
+    el = time.perf_counter() - t
+    n_samples = len(cases) * dist.n
+    rate = n_samples / el
+    print(f"engine: {len(cases)} plant cases x {dist.n} samples = {n_samples:,} PES samples in {el:.2f} s "
+          f"on {os.cpu_count()} cores: {rate / 1e6:.2f} million samples/s "
+          f"({int(sim.diverged.sum())} diverged)")
+    n_fr = 220 * 20
+    cl = d.closed_loop(discretize(cases[0].vcm, b.dt), discretize(cases[0].pzt, b.dt))
+    U = np.vstack([dist.force_A[:n_fr], dist.output_track[:n_fr], dist.noise_track[:n_fr]])
+    t = time.perf_counter()
+    control.forced_response(cl, U=U)
+    el_fr = time.perf_counter() - t
+    rate_fr = n_fr / el_fr
+    print(f"forced_response: {n_fr} samples of the {cl.nstates}-state closed loop in {el_fr:.2f} s: "
+          f"{rate_fr:,.0f} samples/s")
+    print(f"ratio engine / forced_response: {rate / rate_fr:,.0f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,276 @@
+"""Convex, frequency-sampled redesign of the RDOB Q filters (cvxpy, Clarabel).
+
+The periodic structure of eq. (36) is kept and its numerator made the decision:
+
+    Q = (1 - a^N) h z^-(N-m) / (1 - a^N q z^-N),
+
+with ``q`` the baseline's pole shaping (fixed) and ``h`` a zero-phase FIR,
+``h(w) = c_0 + 2 sum_k c_k cos(k w)`` ("numerators over a fixed pole basis"). Then
+``1 - z^-m Q = 1 - g(w) h(w)`` with ``g = (1 - a^N) e^{-jNw} / (1 - a^N q e^{-jNw})``
+is affine in ``c``, so is the sensitivity under approximation (31),
+``S ~ S_0 (1 - g h)``, and every specification below is a second-order cone:
+
+* objective: expected PES variance ``sum_i w_i |S_i|^2 Phi_i`` over the NRRO
+  spectra plus ``sum_k p_k |S(f_k)|^2`` at the RRO harmonics; or the deepest
+  attenuation at the harmonics;
+* ``waterbed_amplification_db``: ``|S/S_base| <= limit`` midway between harmonics;
+* ``peak_sensitivity_db``: ``|S| <= limit`` on the grid;
+* ``mismatch_bound``: ``|Q M_p S_0,p| <= gamma`` on every plant ``p`` of the set, the
+  term eq. (30) adds to (31) (small gain: the approximation holds and the loop stays
+  stable); linear in ``|h|`` because ``h`` is real;
+* PZT stroke: predicted 3 sigma of the PZT displacement and its RRO-driven peak,
+  with the transfer ``T_ym ~ -P_m (C_m + Q/K_m) S_0`` (PZT loop) or
+  ``-P_m C_m S_0 (1 - g h)`` (VCM loop), affine in ``c``;
+* ``pzt_low_band_share``: ``|T_ym| <= beta |1 - S_base|`` below the band edge.
+
+Every solve's status is checked; an infeasible problem names the constraints
+involved (found by dropping groups), an inaccurate one is an error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cvxpy as cp
+import numpy as np
+
+from design.errors import InfeasibleError, SolverError
+
+__all__ = ["RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosine_basis", "fir_from_coefficients"]
+
+
+def cosine_basis(f_hz: np.ndarray, dt: float, n_taps: int) -> np.ndarray:
+    """``(n_f, n_taps + 1)`` matrix with columns ``1, 2 cos(w), ..., 2 cos(K w)``."""
+    w = 2 * np.pi * np.asarray(f_hz) * dt
+    k = np.arange(n_taps + 1)
+    B = 2 * np.cos(np.outer(w, k))
+    B[:, 0] = 1.0
+    return B
+
+
+def fir_from_coefficients(c: np.ndarray) -> np.ndarray:
+    """Symmetric FIR taps ``[c_K, ..., c_1, c_0, c_1, ..., c_K]`` of ``h``."""
+    c = np.asarray(c, float)
+    return np.concatenate([c[:0:-1], c])
+
+
+@dataclass(frozen=True)
+class RdobDesignProblem:
+    """One loop's Q-filter redesign on a frequency grid (all arrays ``(n_f,)``).
+
+    Attributes
+    ----------
+    f_hz, dt : grid [Hz] and sample time [s].
+    g : complex ``(1 - a^N) e^{-jNw} / (1 - a^N q e^{-jNw})``.
+    s0 : complex sensitivity without this RDOB (nominal plant, the other RDOB in place).
+    weight : ``(1/pi) dw_i Phi_i``, NRRO quadrature weights [track^2 per unit |S|^2].
+    f_harm, g_harm, s0_harm, p_harm : the RRO harmonics, ``g`` and ``S_0`` there and
+        the RRO power of each [track^2].
+    s_base_mid, f_mid : baseline ``|S|`` midway between harmonics, and ``g``/``S_0`` there.
+    h_bound : ``|h(w)| <= h_bound(w)`` from the mismatch bound on every plant (inf: none).
+    n_taps : ``K``; ``h`` has ``2K + 1`` taps and borrows ``K`` steps.
+    ym_a, ym_b : PZT displacement per unit output disturbance, ``T_ym = a + b h`` (optional).
+    """
+
+    f_hz: np.ndarray
+    dt: float
+    g: np.ndarray
+    s0: np.ndarray
+    weight: np.ndarray
+    f_harm: np.ndarray
+    g_harm: np.ndarray
+    s0_harm: np.ndarray
+    p_harm: np.ndarray
+    f_mid: np.ndarray
+    g_mid: np.ndarray
+    s0_mid: np.ndarray
+    s_base_mid: np.ndarray
+    h_bound: np.ndarray
+    n_taps: int
+    ym_a: np.ndarray | None = None
+    ym_b: np.ndarray | None = None
+    ym_a_harm: np.ndarray | None = None
+    ym_b_harm: np.ndarray | None = None
+    low_band_hz: float | None = None
+    one_minus_s_base: np.ndarray | None = None
+    nonnegative: bool = True
+
+
+@dataclass(frozen=True)
+class ConvexResult:
+    """What was asked (limits) and what was got (coefficients, values, solver report)."""
+
+    coefficients: np.ndarray
+    taps: np.ndarray
+    objective: float
+    status: str
+    solver: str
+    solve_time_s: float
+    iterations: int | None
+    limits: dict[str, float]
+    achieved: dict[str, float]
+    duals: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def _affine(g: np.ndarray, B: np.ndarray, c: cp.Variable):
+    """Re/Im of ``1 - g h`` with ``h = B c`` as cvxpy expressions."""
+    h = B @ c
+    return 1 - cp.multiply(g.real, h), -cp.multiply(g.imag, h)
+
+
+def solve_rdob_q(
+    pb: RdobDesignProblem,
+    *,
+    objective: Literal["pes_variance", "harmonic_attenuation"] = "pes_variance",
+    waterbed_db: float | None = None,
+    peak_sensitivity_db: float | None = None,
+    mismatch: bool = True,
+    stroke_3sigma_track: float | None = None,
+    stroke_peak_track: float | None = None,
+    low_band_share: float | None = None,
+    solver: str = "CLARABEL",
+    verbose: bool = False,
+) -> ConvexResult:
+    """Solve the SOCP; raise :class:`InfeasibleError` naming the constraint groups
+    that make it infeasible, :class:`SolverError` on any other non-optimal status."""
+    groups = _build(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
+                    stroke_peak_track, low_band_share)
+    c, obj, cons = groups["_c"], groups["_objective"], groups["_constraints"]
+    prob = cp.Problem(cp.Minimize(obj), [x for v in cons.values() for x in v])
+    try:
+        prob.solve(solver=solver, verbose=verbose)
+    except cp.error.SolverError as exc:
+        raise SolverError(f"{solver} failed on the Q-filter problem: {exc}", "solver_error") from exc
+    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        raise InfeasibleError(
+            "the Q-filter problem is infeasible", _culprits(pb, objective, waterbed_db, peak_sensitivity_db, mismatch,
+                                                            stroke_3sigma_track, stroke_peak_track, low_band_share, solver)
+        )
+    if prob.status != cp.OPTIMAL:
+        raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
+    cv = np.asarray(c.value, float)
+    stats = prob.solver_stats
+    duals = {name: np.concatenate([np.atleast_1d(np.asarray(x.dual_value, float)).ravel() for x in v])
+             for name, v in cons.items() if v}
+    limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
+              "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
+              "pzt_low_band_share": low_band_share}
+    return ConvexResult(
+        cv, fir_from_coefficients(cv), float(prob.value), prob.status, solver,
+        float(stats.solve_time or 0.0), stats.num_iters, {k: v for k, v in limits.items() if v is not None},
+        evaluate(pb, cv), duals,
+    )
+
+
+def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
+    B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
+    c = cp.Variable(pb.n_taps + 1, name="c")
+    re, im = _affine(pb.g, B, c)
+    s0r, s0i = pb.s0.real, pb.s0.imag
+    # S = s0 (1 - g h): Re/Im
+    sr = cp.multiply(s0r, re) - cp.multiply(s0i, im)
+    si = cp.multiply(s0i, re) + cp.multiply(s0r, im)
+    Bh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps)
+    hr, hi = _affine(pb.g_harm, Bh, c)
+    shr = cp.multiply(pb.s0_harm.real, hr) - cp.multiply(pb.s0_harm.imag, hi)
+    shi = cp.multiply(pb.s0_harm.imag, hr) + cp.multiply(pb.s0_harm.real, hi)
+    if objective == "pes_variance":
+        w = np.sqrt(pb.weight)
+        p = np.sqrt(pb.p_harm)
+        obj = cp.sum_squares(cp.multiply(w, sr)) + cp.sum_squares(cp.multiply(w, si)) \
+            + cp.sum_squares(cp.multiply(p, shr)) + cp.sum_squares(cp.multiply(p, shi))
+    else:
+        t = cp.Variable(name="t")
+        obj = t
+    cons: dict[str, list] = {}
+    if objective == "harmonic_attenuation":
+        cons["harmonic_attenuation"] = [cp.norm(cp.hstack([shr[k], shi[k]])) <= t for k in range(pb.f_harm.size)]
+    h = B @ c
+    box = []
+    if pb.nonnegative:
+        box += [h >= 0, h <= 1]
+    cons["h_range"] = box
+    if waterbed_db is not None:
+        Bm = cosine_basis(pb.f_mid, pb.dt, pb.n_taps)
+        mr, mi = _affine(pb.g_mid, Bm, c)
+        lim = 10 ** (waterbed_db / 20) * pb.s_base_mid / np.abs(pb.s0_mid)
+        cons["waterbed_amplification_db"] = [cp.SOC(lim, cp.vstack([mr, mi]), axis=0)]
+    if peak_db is not None:
+        cons["peak_sensitivity_db"] = [cp.SOC(np.full(pb.f_hz.size, 10 ** (peak_db / 20)), cp.vstack([sr, si]), axis=0)]
+    if mismatch:
+        finite = np.isfinite(pb.h_bound)
+        if np.any(finite):
+            cons["mismatch_bound"] = [cp.abs(h[finite]) <= pb.h_bound[finite]]
+    if pb.ym_a is not None and (s3 is not None or speak is not None or share is not None):
+        ya = pb.ym_a + 0j
+        yb = pb.ym_b + 0j
+        yr = ya.real + cp.multiply(yb.real, h)
+        yi = ya.imag + cp.multiply(yb.imag, h)
+        if s3 is not None:
+            w = np.sqrt(pb.weight)
+            cons["pzt_stroke_3sigma"] = [3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)])) <= s3]
+        if speak is not None:
+            hh = Bh @ c
+            yhr = pb.ym_a_harm.real + cp.multiply(pb.ym_b_harm.real, hh)
+            yhi = pb.ym_a_harm.imag + cp.multiply(pb.ym_b_harm.imag, hh)
+            amp = np.sqrt(2 * pb.p_harm)  # sinusoid amplitude of each harmonic
+            peak = cp.sum(cp.multiply(amp, cp.norm(cp.vstack([yhr, yhi]), axis=0)))
+            if s3 is not None:
+                w = np.sqrt(pb.weight)
+                peak = peak + 3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)]))
+            cons["pzt_stroke_peak"] = [peak <= speak]
+        if share is not None and pb.low_band_hz is not None:
+            sel = pb.f_hz <= pb.low_band_hz
+            lim = share * np.abs(pb.one_minus_s_base[sel])
+            cons["pzt_low_band_share"] = [cp.SOC(lim, cp.vstack([yr[sel], yi[sel]]), axis=0)]
+    return {"_c": c, "_objective": obj, "_constraints": cons}
+
+
+def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, solver) -> tuple[str, ...]:
+    """Constraint groups whose removal alone makes the problem feasible."""
+    options = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_db,
+               "mismatch_bound": mismatch or None, "pzt_stroke_3sigma_pct": s3, "pzt_stroke_peak_pct": speak,
+               "pzt_low_band_share": share}
+    names = []
+    for drop, val in options.items():
+        if val is None:
+            continue
+        args = dict(waterbed_db=waterbed_db, peak_db=peak_db, mismatch=mismatch, s3=s3, speak=speak, share=share)
+        key = {"waterbed_amplification_db": "waterbed_db", "peak_sensitivity_db": "peak_db", "mismatch_bound": "mismatch",
+               "pzt_stroke_3sigma_pct": "s3", "pzt_stroke_peak_pct": "speak", "pzt_low_band_share": "share"}[drop]
+        args[key] = False if key == "mismatch" else None
+        g = _build(pb, objective, args["waterbed_db"], args["peak_db"], args["mismatch"], args["s3"], args["speak"],
+                   args["share"])
+        prob = cp.Problem(cp.Minimize(g["_objective"]), [x for v in g["_constraints"].values() for x in v])
+        try:
+            prob.solve(solver=solver)
+        except cp.error.SolverError:
+            continue
+        if prob.status == cp.OPTIMAL:
+            names.append(drop)
+    return tuple(names) or tuple(k for k, v in options.items() if v is not None)
+
+
+def evaluate(pb: RdobDesignProblem, c: np.ndarray) -> dict[str, float]:
+    """The specifications at coefficients ``c`` on the problem's grids."""
+    B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
+    h = B @ c
+    s = pb.s0 * (1 - pb.g * h)
+    hh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps) @ c
+    sh = pb.s0_harm * (1 - pb.g_harm * hh)
+    hm = cosine_basis(pb.f_mid, pb.dt, pb.n_taps) @ c
+    sm = pb.s0_mid * (1 - pb.g_mid * hm)
+    out = {
+        "pes_variance": float(np.sum(pb.weight * np.abs(s) ** 2) + np.sum(pb.p_harm * np.abs(sh) ** 2)),
+        "nrro_variance": float(np.sum(pb.weight * np.abs(s) ** 2)),
+        "waterbed_amplification_db": float(np.max(20 * np.log10(np.abs(sm) / pb.s_base_mid))),
+        "peak_sensitivity_db": float(np.max(20 * np.log10(np.abs(s)))),
+        "max_h_over_bound": float(np.max(np.abs(h) / pb.h_bound)) if np.any(np.isfinite(pb.h_bound)) else 0.0,
+    }
+    if pb.ym_a is not None:
+        y = pb.ym_a + pb.ym_b * h
+        yh = pb.ym_a_harm + pb.ym_b_harm * hh
+        out["pzt_stroke_3sigma_track"] = float(3 * np.sqrt(np.sum(pb.weight * np.abs(y) ** 2)))
+        out["pzt_stroke_rro_peak_track"] = float(np.sum(np.sqrt(2 * pb.p_harm) * np.abs(yh)))
+    return out

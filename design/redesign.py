@@ -1,0 +1,172 @@
+"""Frequency data of a Q-filter redesign: from a dual-stage design, its plant set and
+the disturbance spectra (given as arrays) to a :class:`design.convex.RdobDesignProblem`,
+and back from the optimum to a design with the new Q filter."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Literal
+
+import control
+import numpy as np
+
+from design.convex import RdobDesignProblem, fir_from_coefficients
+from design.dualstage import DualStageDesign
+from design.filters import ZeroPhaseFilter
+from design.lti import freqresp
+from design.rdob import DisturbanceObserver
+
+__all__ = ["LoopResponses", "loop_responses", "rdob_problem", "with_numerator", "harmonic_grid"]
+
+
+def harmonic_grid(dt: float, period: int, *, n_log: int = 1200, per_harmonic: int = 9, halfwidth_hz: float = 6.0) -> np.ndarray:
+    """Log-spaced points plus dense points around every harmonic ``k/(N dt)`` up to
+    Nyquist; about ``n_log + 110 per_harmonic`` points (>= 2000 by default)."""
+    nyq = 0.5 / dt
+    h = np.arange(1, period // 2 + 1) / (period * dt)
+    off = np.linspace(-halfwidth_hz, halfwidth_hz, per_harmonic)
+    f = np.concatenate([np.logspace(0, np.log10(nyq), n_log), (h[:, None] + off[None, :]).ravel()])
+    return np.unique(f[(f > 0) & (f < nyq)])
+
+
+class LoopResponses:
+    """Frequency responses of one design on one plant: everything eq. (8), (29), (30),
+    (34), (35) need, on a grid."""
+
+    def __init__(self, design: DualStageDesign, pv: control.StateSpace, pm: control.StateSpace | None, f: np.ndarray):
+        dt = design.dt
+        self.design, self.pv_sys, self.pm_sys = design, pv, pm
+        self.f = f
+        self.z = np.exp(2j * np.pi * f * dt)
+        self.pv = freqresp(pv, f)
+        self.cv0 = freqresp(design.vcm.ss(), f)
+        self.dual = design.dual_stage
+        if self.dual:
+            self.pm = freqresp(pm, f)
+            self.cm0 = freqresp(design.pzt.ss(), f)
+            self.pmh = freqresp(design.pm_hat, f)
+        self.vdob, self.mdob = design.vcm_dob, design.pzt_dob
+        self.cv = self.cv0 if self.vdob is None else self.vdob.equivalent_response(self.cv0, f, dt)
+        if self.dual:
+            self.cm = self.cm0 if self.mdob is None else self.mdob.equivalent_response(self.cm0, f, dt)
+
+    def at(self, f: np.ndarray) -> "LoopResponses":
+        """The same design and plant on another grid."""
+        return LoopResponses(self.design, self.pv_sys, self.pm_sys, f)
+
+    def sensitivity(self, cv: np.ndarray | None = None, cm: np.ndarray | None = None) -> np.ndarray:
+        """Eq. (8) with the given (or the design's) controllers."""
+        cv = self.cv if cv is None else cv
+        lv = cv * self.pv
+        if not self.dual:
+            return 1 / (1 + lv)
+        cm = self.cm if cm is None else cm
+        return 1 / ((1 + lv) * (1 + cm * self.pm) + lv * cm * (self.pmh - self.pm))
+
+    def pzt_displacement(self, cv: np.ndarray | None = None, cm: np.ndarray | None = None) -> np.ndarray:
+        """``T_ym = -P_m C_m S`` per unit output disturbance."""
+        if not self.dual:
+            return np.zeros_like(self.f, dtype=complex)
+        cm = self.cm if cm is None else cm
+        return -self.pm * cm * self.sensitivity(cv, cm)
+
+
+def loop_responses(design, pv, pm, f) -> LoopResponses:
+    return LoopResponses(design, pv, pm, f)
+
+
+def _g(dob: DisturbanceObserver, f: np.ndarray, dt: float) -> np.ndarray:
+    q = dob.q_filter
+    w = 2 * np.pi * f * dt
+    E = np.exp(-1j * w * q.period)
+    return (1 - q.alpha_n) * E / (1 - q.alpha_n * q.q_response(f, dt) * E)
+
+
+def rdob_problem(
+    design: DualStageDesign,
+    loop: Literal["vcm", "pzt"],
+    nominal: LoopResponses,
+    plants: list[LoopResponses],
+    *,
+    weight: np.ndarray,
+    harmonics_hz: np.ndarray,
+    rro_power: np.ndarray,
+    n_taps: int,
+    gamma: float = 0.5,
+    low_band_hz: float | None = None,
+    nonnegative: bool = True,
+) -> RdobDesignProblem:
+    """Assemble the convex problem for the Q numerator of ``loop``'s RDOB.
+
+    ``weight`` is the NRRO quadrature weight on ``nominal.f``; ``rro_power`` the RRO
+    power [track^2] at ``harmonics_hz``; ``gamma`` the mismatch bound.
+    """
+    dt = design.dt
+    dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
+    if dob is None:
+        raise ValueError(f"the design has no RDOB on the {loop} loop to redesign")
+    q = dob.q_filter
+    m = q.rel_degree
+
+    def parts(r: LoopResponses, f: np.ndarray):
+        """S_0 (this RDOB off), g, the mismatch factor M_p and T_ym = a + b h."""
+        zm = np.exp(-2j * np.pi * f * dt * m)
+        g = _g(dob, f, dt)
+        pn_inv = freqresp(dob.inverse, f)
+        if loop == "vcm":
+            s0 = r.sensitivity(cv=r.cv0)
+            if r.dual:
+                lm = r.cm * r.pm
+                M = (r.pv * pn_inv - zm) * (1 + lm) + r.pv * pn_inv * r.cm * (r.pmh - r.pm)
+                a = -r.pm * r.cm * s0
+                b = -a * g
+            else:
+                M = r.pv * pn_inv - zm
+                a = b = np.zeros_like(f, dtype=complex)
+        else:
+            s0 = r.sensitivity(cm=r.cm0)
+            lv = r.cv * r.pv
+            M = (1 + lv) * (r.pm * pn_inv - zm) + lv * pn_inv * (r.pmh - r.pm)
+            # T_ym ~ -P_m (C_m + Q P_n^-1) S_0 with Q = g h z^m
+            a = -r.pm * r.cm0 * s0
+            b = -r.pm * pn_inv * (g / zm) * s0
+        return s0, g, M, a, b
+
+    f = nominal.f
+    s0, g, _, a, b = parts(nominal, f)
+    N = q.period
+    f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
+    f_mid = f_mid[f_mid < 0.5 / dt]
+    nom_mid, nom_h = nominal.at(f_mid), nominal.at(harmonics_hz)
+    s0m, gm, _, _, _ = parts(nom_mid, f_mid)
+    s0h, gh, _, ah, bh = parts(nom_h, harmonics_hz)
+    s_base_mid = np.abs(nom_mid.sensitivity())
+    # Mismatch bound on every plant: |Q M_p S0_p| <= gamma with |Q| = |g h|
+    bound = np.full(f.size, np.inf)
+    for r in plants:
+        s0p, gp, Mp, _, _ = parts(r, f)
+        denom = np.abs(gp * Mp * s0p)
+        with np.errstate(divide="ignore"):
+            bound = np.minimum(bound, np.where(denom > 0, gamma / denom, np.inf))
+    dual = nominal.dual
+    return RdobDesignProblem(
+        f_hz=f, dt=dt, g=g, s0=s0, weight=weight, f_harm=harmonics_hz, g_harm=gh, s0_harm=s0h, p_harm=rro_power,
+        f_mid=f_mid, g_mid=gm, s0_mid=s0m, s_base_mid=s_base_mid, h_bound=bound, n_taps=n_taps,
+        ym_a=a if dual else None, ym_b=b if dual else None,
+        ym_a_harm=ah if dual else None, ym_b_harm=bh if dual else None,
+        low_band_hz=low_band_hz, one_minus_s_base=(1 - nominal.sensitivity()) if low_band_hz is not None else None,
+        nonnegative=nonnegative,
+    )
+
+
+def with_numerator(design: DualStageDesign, loop: Literal["vcm", "pzt"], c: np.ndarray, name: str) -> DualStageDesign:
+    """The design with the RDOB numerator ``h`` of ``loop`` set to the FIR of ``c``."""
+    dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
+    taps = fir_from_coefficients(c)
+    K = c.size - 1
+    h = ZeroPhaseFilter(np.array([1.0]), np.array([1.0]), taps, K, 0.0, f"convex FIR h, {2 * K + 1} taps")
+    new_q = replace(dob.q_filter, h=h)
+    new_dob = replace(dob, q_filter=new_q)
+    if loop == "vcm":
+        return replace(design, vcm_dob=new_dob, name=name, _cache={})
+    return replace(design, pzt_dob=new_dob, name=name, _cache={})
