@@ -81,10 +81,17 @@ class DualStageDesign:
     def dual_stage(self) -> bool:
         return self.pzt is not None
 
+    def bare_controller(self, which: str) -> control.StateSpace:
+        """``C_v`` or ``C_m`` without RDOB, built once."""
+        key = f"{which}0"
+        if key not in self._cache:
+            self._cache[key] = (self.vcm if which == "vcm" else self.pzt).ss()
+        return self._cache[key]
+
     def vcm_controller(self) -> control.StateSpace:
         """``C_v`` or, with the VCM RDOB, ``C_v,eq`` of eq. (29) (input ``e_v``)."""
         if "cv" not in self._cache:
-            c = self.vcm.ss()
+            c = self.bare_controller("vcm")
             self._cache["cv"] = c if self.vcm_dob is None else self.vcm_dob.equivalent_controller(c)
         return self._cache["cv"]
 
@@ -93,7 +100,7 @@ class DualStageDesign:
         if self.pzt is None:
             return None
         if "cm" not in self._cache:
-            c = self.pzt.ss()
+            c = self.bare_controller("pzt")
             self._cache["cm"] = c if self.pzt_dob is None else self.pzt_dob.equivalent_controller(c)
         return self._cache["cm"]
 
@@ -110,10 +117,10 @@ class DualStageDesign:
         """Controller frequency responses on ``f_hz`` (RDOBs in closed form):
         ``cv`` (``C_v`` or ``C_v,eq``), ``cm``, ``pm_hat``; ``cv0``, ``cm0`` without RDOBs."""
         f = np.asarray(f_hz, float)
-        cv0 = freqresp(self.vcm.ss(), f)
+        cv0 = freqresp(self.bare_controller("vcm"), f)
         out = {"cv0": cv0, "cv": cv0 if self.vcm_dob is None else self.vcm_dob.equivalent_response(cv0, f, self.dt)}
         if self.dual_stage:
-            cm0 = freqresp(self.pzt.ss(), f)
+            cm0 = freqresp(self.bare_controller("pzt"), f)
             out["cm0"] = cm0
             out["cm"] = cm0 if self.pzt_dob is None else self.pzt_dob.equivalent_response(cm0, f, self.dt)
             out["pm_hat"] = freqresp(self.pm_hat, f)
@@ -139,7 +146,7 @@ class DualStageDesign:
         """A crossover-search grid resolving the plants' resonances, the controllers'
         poles and the RDOB combs."""
         poles = [np.linalg.eigvals(np.asarray(p.A, float)) for p in plants if p is not None and p.nstates]
-        for c in (self.vcm.ss(), None if self.pzt is None else self.pzt.ss()):
+        for c in (self.bare_controller("vcm"), None if self.pzt is None else self.bare_controller("pzt")):
             if c is not None and c.nstates:
                 poles.append(np.linalg.eigvals(np.asarray(c.A, float)))
         parts = [margin_grid(self.dt, poles=np.concatenate(poles) if poles else None)]

@@ -39,11 +39,11 @@ class LoopResponses:
         self.f = f
         self.z = np.exp(2j * np.pi * f * dt)
         self.pv = freqresp(pv, f)
-        self.cv0 = freqresp(design.vcm.ss(), f)
+        self.cv0 = freqresp(design.bare_controller("vcm"), f)
         self.dual = design.dual_stage
         if self.dual:
             self.pm = freqresp(pm, f)
-            self.cm0 = freqresp(design.pzt.ss(), f)
+            self.cm0 = freqresp(design.bare_controller("pzt"), f)
             self.pmh = freqresp(design.pm_hat, f)
         self.vdob, self.mdob = design.vcm_dob, design.pzt_dob
         self.cv = self.cv0 if self.vdob is None else self.vdob.equivalent_response(self.cv0, f, dt)

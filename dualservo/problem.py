@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 __all__ = [
@@ -286,6 +287,12 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
             errors.append((f"candidates.{c.name}", "vcm_rdob = true needs a [design.vcm_rdob] section"))
         if c.pzt_rdob and (p.design.pzt_rdob is None or c.stages != "dual"):
             errors.append((f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]"))
+    if p.validation is not None:
+        n = p.validation.revolutions * p.timing.sectors
+        kept = (n - int(np.ceil(10e-3 / dt - 1e-9))) // p.timing.sectors
+        if kept < 2:
+            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} whole "
+                           "revolutions after the first 10 ms are discarded; at least 2 are needed for RPE and NRPE"))
     for name, spec in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
         if spec is not None and spec.band_hz is not None and spec.band_hz[1] >= nyq:
             errors.append((f"{name}.band_hz", f"the high edge {spec.band_hz[1]} Hz is not below Nyquist {nyq:.1f} Hz"))

@@ -73,7 +73,7 @@ def test_unstable_case_is_reported_not_simulated(built):
     from validation.study import evaluate_candidate
 
     d = built.candidates["dual_stage_rdob"]
-    dist = generate(DisturbanceModel(seed=1), built.dt, 220 * 3)
+    dist = generate(DisturbanceModel(seed=1), built.dt, 220 * 6)
     from dataclasses import replace
 
     wild = replace(built.cases[0], label="wild", vcm=replace(built.cases[0].vcm, loop_gain=50.0))

@@ -120,9 +120,9 @@ def simulate(
     else:
         Am, Bm, Cm = np.zeros((1, 1, len(cases))), np.zeros((1, len(cases))), np.zeros((1, len(cases)))
         u_lim = np.inf
-    cv = _siso(design.vcm.ss())
+    cv = _siso(design.bare_controller("vcm"))
     if has_pzt:
-        cm, ph = _siso(design.pzt.ss()), _siso(design.pm_hat)
+        cm, ph = _siso(design.bare_controller("pzt")), _siso(design.pm_hat)
     else:
         cm = ph = (np.zeros((1, 1)), np.zeros(1), np.zeros(1), 0.0)
     if ph[3] != 0.0:
