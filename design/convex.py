@@ -29,7 +29,8 @@ involved (found by dropping groups), an inaccurate one is an error.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import cvxpy as cp
@@ -37,7 +38,8 @@ import numpy as np
 
 from design.errors import InfeasibleError, SolverError
 
-__all__ = ["RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosine_basis", "fir_from_coefficients"]
+__all__ = ["RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosine_basis", "fir_from_coefficients", "evaluate",
+           "evaluate_h"]
 
 
 def cosine_basis(f_hz: np.ndarray, dt: float, n_taps: int) -> np.ndarray:
@@ -71,6 +73,10 @@ class RdobDesignProblem:
     h_bound : ``|h(w)| <= h_bound(w)`` from the mismatch bound on every plant (inf: none).
     n_taps : ``K``; ``h`` has ``2K + 1`` taps and borrows ``K`` steps.
     ym_a, ym_b : PZT displacement per unit output disturbance, ``T_ym = a + b h`` (optional).
+    beta, beta_mid, beta_harm : the exact sensitivity (30) is ``S_0 (1 - g h) / (1 + beta h)``
+        and ``T_ym = (a + b h) / (1 + beta h)``; approximation (31) sets ``beta = 0``.
+    at : numerator values on the three grids at which the exact problem is linearised
+        (None: approximation (31)).
     """
 
     f_hz: np.ndarray
@@ -95,6 +101,26 @@ class RdobDesignProblem:
     low_band_hz: float | None = None
     one_minus_s_base: np.ndarray | None = None
     nonnegative: bool = True
+    beta: np.ndarray | None = None
+    beta_mid: np.ndarray | None = None
+    beta_harm: np.ndarray | None = None
+    at: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def linearised_at(self, h: np.ndarray, hh: np.ndarray, hm: np.ndarray) -> RdobDesignProblem:
+        """The problem posed on the exact sensitivity (30), linearised at the numerator
+        values ``h, hh, hm`` (main, harmonic, midway grids); see :func:`solve_rdob_q`."""
+        return replace(self, at=(np.asarray(h, float), np.asarray(hh, float), np.asarray(hm, float)))
+
+    def _denominator(self, grid: int, h):
+        """``(|1 + beta h_0|, Re(u* (1 + beta h)))`` on one grid, ``u`` the phase of
+        ``1 + beta h_0``: the frozen magnitude (objective) and the affine lower bound
+        of ``|1 + beta h|`` (constraints). Under (31): ``(1, 1)``."""
+        if self.at is None:
+            return 1.0, 1.0
+        beta = (self.beta, self.beta_harm, self.beta_mid)[grid]
+        d0 = 1 + beta * self.at[grid]
+        u = d0 / np.abs(d0)
+        return np.abs(d0), np.real(np.conj(u)) + cp.multiply(np.real(np.conj(u) * beta), h)
 
 
 @dataclass(frozen=True)
@@ -137,9 +163,14 @@ def solve_rdob_q(
     groups = _build(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
                     stroke_peak_track, low_band_share)
     c, obj, cons = groups["_c"], groups["_objective"], groups["_constraints"]
-    prob = cp.Problem(cp.Minimize(obj), [x for v in cons.values() for x in v])
+    # Scale the objective to about 1 at h = 0 (the variances are ~1e-3 track^2); the
+    # objective and the duals are reported unscaled.
+    scale = _objective_scale(pb, objective)
+    prob = cp.Problem(cp.Minimize(scale * obj), [x for v in cons.values() for x in v])
     try:
-        prob.solve(solver=solver, verbose=verbose)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # an inaccurate end is raised below, by status
+            prob.solve(solver=solver, verbose=verbose)
     except cp.error.SolverError as exc:
         raise SolverError(f"{solver} failed on the Q-filter problem: {exc}", "solver_error") from exc
     if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
@@ -151,33 +182,53 @@ def solve_rdob_q(
         raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
     cv = np.asarray(c.value, float)
     stats = prob.solver_stats
-    duals = {name: np.concatenate([np.atleast_1d(np.asarray(x.dual_value, float)).ravel() for x in v])
-             for name, v in cons.items() if v}
+    duals = {name: np.concatenate([_flat(x.dual_value) for x in v]) / scale for name, v in cons.items() if v}
     limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
               "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
               "pzt_low_band_share": low_band_share}
     return ConvexResult(
-        cv, fir_from_coefficients(cv), float(prob.value), prob.status, solver,
+        cv, fir_from_coefficients(cv), float(prob.value) / scale, prob.status, solver,
         float(stats.solve_time or 0.0), stats.num_iters, {k: v for k, v in limits.items() if v is not None},
         evaluate(pb, cv), duals,
     )
 
 
+def _objective_scale(pb: RdobDesignProblem, objective: str) -> float:
+    if objective != "pes_variance":
+        return 1.0
+    v = evaluate(pb, np.zeros(pb.n_taps + 1))["pes_variance"]
+    return 1.0 / v if v > 0 else 1.0
+
+
+def _flat(dual) -> np.ndarray:
+    """A constraint's dual as one vector (a cone's dual comes as a list of parts)."""
+    if isinstance(dual, (list, tuple)):
+        return np.concatenate([_flat(d) for d in dual]) if dual else np.zeros(0)
+    return np.atleast_1d(np.asarray(dual, float)).ravel()
+
+
 def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
     c = cp.Variable(pb.n_taps + 1, name="c")
+    Bh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps)
+    Bm = cosine_basis(pb.f_mid, pb.dt, pb.n_taps)
+    # Exact S = S0 (1 - g h) / (1 + beta h). Objective and stroke: |1 + beta h| frozen at
+    # the linearisation point. Peak, waterbed, low-band share: |1 + beta h| replaced by
+    # its affine lower bound, so these cones are an inner (safe) approximation.
+    den, low = pb._denominator(0, B @ c)
+    den_h, _ = pb._denominator(1, Bh @ c)
+    den_m, low_m = pb._denominator(2, Bm @ c)
     re, im = _affine(pb.g, B, c)
     s0r, s0i = pb.s0.real, pb.s0.imag
     # S = s0 (1 - g h): Re/Im
     sr = cp.multiply(s0r, re) - cp.multiply(s0i, im)
     si = cp.multiply(s0i, re) + cp.multiply(s0r, im)
-    Bh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps)
     hr, hi = _affine(pb.g_harm, Bh, c)
     shr = cp.multiply(pb.s0_harm.real, hr) - cp.multiply(pb.s0_harm.imag, hi)
     shi = cp.multiply(pb.s0_harm.imag, hr) + cp.multiply(pb.s0_harm.real, hi)
     if objective == "pes_variance":
-        w = np.sqrt(pb.weight)
-        p = np.sqrt(pb.p_harm)
+        w = np.sqrt(pb.weight) / den
+        p = np.sqrt(pb.p_harm) / den_h
         obj = cp.sum_squares(cp.multiply(w, sr)) + cp.sum_squares(cp.multiply(w, si)) \
             + cp.sum_squares(cp.multiply(p, shr)) + cp.sum_squares(cp.multiply(p, shi))
     else:
@@ -185,21 +236,25 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
         obj = t
     cons: dict[str, list] = {}
     if objective == "harmonic_attenuation":
-        cons["harmonic_attenuation"] = [cp.norm(cp.hstack([shr[k], shi[k]])) <= t for k in range(pb.f_harm.size)]
+        cons["harmonic_attenuation"] = [cp.SOC(t * np.broadcast_to(den_h, pb.f_harm.shape), cp.vstack([shr, shi]), axis=0)]
     h = B @ c
     box = []
     if pb.nonnegative:
         box += [h >= 0, h <= 1]
     cons["h_range"] = box
     if waterbed_db is not None:
-        Bm = cosine_basis(pb.f_mid, pb.dt, pb.n_taps)
         mr, mi = _affine(pb.g_mid, Bm, c)
         lim = 10 ** (waterbed_db / 20) * pb.s_base_mid / np.abs(pb.s0_mid)
-        cons["waterbed_amplification_db"] = [cp.SOC(lim, cp.vstack([mr, mi]), axis=0)]
+        cons["waterbed_amplification_db"] = [cp.SOC(cp.multiply(lim, low_m) if pb.at is not None else lim,
+                                                    cp.vstack([mr, mi]), axis=0)]
     if peak_db is not None:
-        cons["peak_sensitivity_db"] = [cp.SOC(np.full(pb.f_hz.size, 10 ** (peak_db / 20)), cp.vstack([sr, si]), axis=0)]
+        lim = np.full(pb.f_hz.size, 10 ** (peak_db / 20))
+        cons["peak_sensitivity_db"] = [cp.SOC(cp.multiply(lim, low) if pb.at is not None else lim,
+                                              cp.vstack([sr, si]), axis=0)]
     if mismatch:
-        finite = np.isfinite(pb.h_bound)
+        # Only where the bound bites: with 0 <= h <= 1 a bound above 1 is implied, and
+        # the huge bounds where the mismatch vanishes would spoil the conditioning.
+        finite = pb.h_bound < (1.0 if pb.nonnegative else np.inf)
         if np.any(finite):
             cons["mismatch_bound"] = [cp.abs(h[finite]) <= pb.h_bound[finite]]
     if pb.ym_a is not None and (s3 is not None or speak is not None or share is not None):
@@ -208,22 +263,28 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
         yr = ya.real + cp.multiply(yb.real, h)
         yi = ya.imag + cp.multiply(yb.imag, h)
         if s3 is not None:
-            w = np.sqrt(pb.weight)
+            w = np.sqrt(pb.weight) / den
             cons["pzt_stroke_3sigma"] = [3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)])) <= s3]
         if speak is not None:
             hh = Bh @ c
             yhr = pb.ym_a_harm.real + cp.multiply(pb.ym_b_harm.real, hh)
             yhi = pb.ym_a_harm.imag + cp.multiply(pb.ym_b_harm.imag, hh)
             amp = np.sqrt(2 * pb.p_harm)  # sinusoid amplitude of each harmonic
-            peak = cp.sum(cp.multiply(amp, cp.norm(cp.vstack([yhr, yhi]), axis=0)))
-            if s3 is not None:
-                w = np.sqrt(pb.weight)
-                peak = peak + 3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)]))
+            # Epigraph form (better conditioned than a sum of norms): |T_ym(f_k)| <= t_k,
+            # 3 sigma <= u, sum_k A_k t_k + u <= limit.
+            tk = cp.Variable(pb.f_harm.size, name="t_harm")
+            u = cp.Variable(name="u_3sigma")
+            w = np.sqrt(pb.weight) / den
+            epi = [cp.SOC(tk, cp.vstack([yhr, yhi]), axis=0),
+                   cp.SOC(u / 3, cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)]))]
+            peak = cp.sum(cp.multiply(amp / den_h, tk)) + (u if s3 is not None else 0)
+            cons["pzt_stroke_peak_epigraph"] = epi if s3 is not None else epi[:1]
             cons["pzt_stroke_peak"] = [peak <= speak]
         if share is not None and pb.low_band_hz is not None:
             sel = pb.f_hz <= pb.low_band_hz
             lim = share * np.abs(pb.one_minus_s_base[sel])
-            cons["pzt_low_band_share"] = [cp.SOC(lim, cp.vstack([yr[sel], yi[sel]]), axis=0)]
+            cons["pzt_low_band_share"] = [cp.SOC(cp.multiply(lim, low[sel]) if pb.at is not None else lim,
+                                                 cp.vstack([yr[sel], yi[sel]]), axis=0)]
     return {"_c": c, "_objective": obj, "_constraints": cons}
 
 
@@ -252,25 +313,39 @@ def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, s
     return tuple(names) or tuple(k for k, v in options.items() if v is not None)
 
 
-def evaluate(pb: RdobDesignProblem, c: np.ndarray) -> dict[str, float]:
-    """The specifications at coefficients ``c`` on the problem's grids."""
-    B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
-    h = B @ c
-    s = pb.s0 * (1 - pb.g * h)
-    hh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps) @ c
-    sh = pb.s0_harm * (1 - pb.g_harm * hh)
-    hm = cosine_basis(pb.f_mid, pb.dt, pb.n_taps) @ c
-    sm = pb.s0_mid * (1 - pb.g_mid * hm)
+def evaluate(pb: RdobDesignProblem, c: np.ndarray, *, exact: bool = False) -> dict[str, float]:
+    """The specifications at coefficients ``c`` on the problem's grids, under
+    approximation (31) or (``exact``) with the exact sensitivity (30)."""
+    n = pb.n_taps
+    return evaluate_h(pb, cosine_basis(pb.f_hz, pb.dt, n) @ c, cosine_basis(pb.f_harm, pb.dt, n) @ c,
+                      cosine_basis(pb.f_mid, pb.dt, n) @ c, exact=exact)
+
+
+def evaluate_h(pb: RdobDesignProblem, h: np.ndarray, hh: np.ndarray, hm: np.ndarray, *, exact: bool = False) -> dict[str, float]:
+    """The specifications for numerator values ``h``, ``hh``, ``hm`` on the main, harmonic
+    and midway grids."""
+    one = np.ones_like
+    den = (1 + pb.beta * h) if exact else one(h)
+    den_h = (1 + pb.beta_harm * hh) if exact else one(hh)
+    den_m = (1 + pb.beta_mid * hm) if exact else one(hm)
+    s = pb.s0 * (1 - pb.g * h) / den
+    sh = pb.s0_harm * (1 - pb.g_harm * hh) / den_h
+    sm = pb.s0_mid * (1 - pb.g_mid * hm) / den_m
     out = {
         "pes_variance": float(np.sum(pb.weight * np.abs(s) ** 2) + np.sum(pb.p_harm * np.abs(sh) ** 2)),
         "nrro_variance": float(np.sum(pb.weight * np.abs(s) ** 2)),
         "waterbed_amplification_db": float(np.max(20 * np.log10(np.abs(sm) / pb.s_base_mid))),
         "peak_sensitivity_db": float(np.max(20 * np.log10(np.abs(s)))),
+        "harmonic_max_abs_s": float(np.max(np.abs(sh))),
         "max_h_over_bound": float(np.max(np.abs(h) / pb.h_bound)) if np.any(np.isfinite(pb.h_bound)) else 0.0,
     }
     if pb.ym_a is not None:
-        y = pb.ym_a + pb.ym_b * h
-        yh = pb.ym_a_harm + pb.ym_b_harm * hh
+        y = (pb.ym_a + pb.ym_b * h) / den
+        yh = (pb.ym_a_harm + pb.ym_b_harm * hh) / den_h
+        if pb.low_band_hz is not None:
+            sel = pb.f_hz <= pb.low_band_hz
+            out["pzt_low_band_share"] = float(np.max(np.abs(y[sel]) / np.abs(pb.one_minus_s_base[sel])))
         out["pzt_stroke_3sigma_track"] = float(3 * np.sqrt(np.sum(pb.weight * np.abs(y) ** 2)))
         out["pzt_stroke_rro_peak_track"] = float(np.sum(np.sqrt(2 * pb.p_harm) * np.abs(yh)))
+        out["pzt_stroke_peak_track"] = out["pzt_stroke_rro_peak_track"] + out["pzt_stroke_3sigma_track"]
     return out

@@ -169,27 +169,30 @@ class DualStageDesign:
     ) -> control.StateSpace:
         """The linear closed loop (saturation left out), CONTRACT's ``closed_loops.npz``.
 
+        Every block is named: python-control's automatic names (``sys[k]``) come from a
+        per-process counter and collide between systems made in different processes.
+
         Inputs: force disturbance at the VCM input [A], output disturbance [track],
         sensor noise [track]. Outputs: PES [track], PZT displacement [track], VCM input
         [A], PZT input [V] (the last rows zero for single stage).
         """
         dt = self.dt
-        pv = control.ss(vcm_plant, inputs="uv_tot", outputs="yv")
-        cv = control.ss(self.vcm_controller(), inputs="ev", outputs="uv")
+        pv = control.ss(vcm_plant, inputs="uv_tot", outputs="yv", name="Pv")
+        cv = control.ss(self.vcm_controller(), inputs="ev", outputs="uv", name="Cv")
         blocks = [pv, cv]
-        sum_u = control.summing_junction(["uv", "df"], "uv_tot", dt=dt)
+        sum_u = control.summing_junction(["uv", "df"], "uv_tot", dt=dt, name="sum_u")
         if self.dual_stage:
-            pm = control.ss(pzt_plant, inputs="um", outputs="ym")
-            cm = control.ss(self.pzt_controller(), inputs="e", outputs="um")
-            ph = control.ss(self.pm_hat, inputs="um", outputs="ym_hat")
-            sum_y = control.summing_junction(["yv", "ym", "do", "n"], "pes", dt=dt)
-            sum_ev = control.summing_junction(["-pes", "ym_hat"], "ev", dt=dt)
-            neg = control.summing_junction(["-pes"], "e", dt=dt)
+            pm = control.ss(pzt_plant, inputs="um", outputs="ym", name="Pm")
+            cm = control.ss(self.pzt_controller(), inputs="e", outputs="um", name="Cm")
+            ph = control.ss(self.pm_hat, inputs="um", outputs="ym_hat", name="Pm_hat")
+            sum_y = control.summing_junction(["yv", "ym", "do", "n"], "pes", dt=dt, name="sum_y")
+            sum_ev = control.summing_junction(["-pes", "ym_hat"], "ev", dt=dt, name="sum_ev")
+            neg = control.summing_junction(["-pes"], "e", dt=dt, name="neg")
             blocks += [pm, cm, ph, sum_y, sum_ev, neg, sum_u]
             outputs = ["pes", "ym", "uv", "um"]
         else:
-            sum_y = control.summing_junction(["yv", "do", "n"], "pes", dt=dt)
-            sum_ev = control.summing_junction(["-pes"], "ev", dt=dt)
+            sum_y = control.summing_junction(["yv", "do", "n"], "pes", dt=dt, name="sum_y")
+            sum_ev = control.summing_junction(["-pes"], "ev", dt=dt, name="sum_ev")
             blocks += [sum_y, sum_ev, sum_u]
             outputs = ["pes", "uv"]
         cl = control.interconnect(blocks, inputs=["df", "do", "n"], outputs=outputs, check_unused=False)

@@ -27,6 +27,7 @@ __all__ = [
     "zero_phase_lowpass",
     "butterworth_bandpass",
     "zero_phase_bandpass",
+    "zero_phase_from_causal",
     "zero_phase_product",
 ]
 
@@ -193,13 +194,27 @@ def zero_phase_bandpass(
     order: int, f_low_hz: float, f_high_hz: float, dt: float, *, max_advance: int, tol: float = 1e-9
 ) -> ZeroPhaseFilter:
     """Eq. (38): ``bp(z, z^-1) = bp(z) bp(z^-1)``, with the anti-causal ``bp(z)``
-    truncated to an FIR that fits in ``max_advance`` borrowed steps.
-
-    The FIR is the impulse response of ``bp(z^-1)`` reversed in time; it is cut at the
-    first length whose discarded tail has l1-norm below ``tol`` (which bounds the
-    response error), or at ``max_advance + 1`` taps if that comes first.
-    """
+    truncated to an FIR that fits in ``max_advance`` borrowed steps (see
+    :func:`zero_phase_from_causal`)."""
     b, a = butterworth_bandpass(order, f_low_hz, f_high_hz, dt)
+    return zero_phase_from_causal(b, a, max_advance=max_advance, tol=tol, label=f"bp({f_low_hz:g}-{f_high_hz:g} Hz)")
+
+
+def zero_phase_from_causal(
+    b: np.ndarray, a: np.ndarray, *, max_advance: int, tol: float = 1e-9, label: str = ""
+) -> ZeroPhaseFilter:
+    """``G(z) G(z^-1)`` of a stable causal ``G = b/a`` (powers of ``z^-1``): real and
+    equal to ``|G|^2`` on the unit circle.
+
+    The anti-causal ``G(z)`` is the impulse response of ``G`` reversed in time, cut at
+    the first length whose discarded tail has l1-norm below ``tol``, or at
+    ``max_advance + 1`` taps if that comes first; ``truncation_error`` is that tail
+    times ``max|G|``, a bound on the response error.
+    """
+    b = np.asarray(b, float)
+    a = np.asarray(a, float)
+    if a.size > 1 and np.any(np.abs(np.roots(a)) >= 1):
+        raise ValueError(f"{label or 'G'}: the causal part must be stable to take G(z) G(1/z)")
     n_max = max_advance + 1
     n_long = max(4 * n_max, 4096)
     imp = np.zeros(n_long)
@@ -208,9 +223,11 @@ def zero_phase_bandpass(
     tail = np.cumsum(np.abs(h[::-1]))[::-1]  # tail[i] = sum_{k>=i} |h_k|
     below = np.nonzero(tail < tol)[0]
     n = int(min(below[0] if below.size else n_long, n_max))
-    err = float(tail[n]) if n < n_long else 0.0
+    # |G(z) (G(1/z) - G_cut(1/z))| <= max|G| * tail; max|G| on a 16384-point grid.
+    peak = float(np.max(np.abs(sig.freqz(b, a, worN=16384)[1])))
+    err = float(tail[n]) * peak if n < n_long else 0.0
     fir = h[:n][::-1].copy()  # z^-(n-1) * sum_k h_k z^k
-    return ZeroPhaseFilter(b, a, fir, n - 1, err, f"bp({f_low_hz:g}-{f_high_hz:g} Hz)")
+    return ZeroPhaseFilter(b, a, fir, n - 1, err, label)
 
 
 def zero_phase_product(*filters: ZeroPhaseFilter) -> ZeroPhaseFilter:

@@ -11,8 +11,8 @@ frequency response.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import control
 import numpy as np

@@ -107,7 +107,7 @@ class ModalPlant:
             out = out + n / (s**2 + 2 * m.damping * w * s + w**2)
         return self.loop_gain * out * np.exp(-s * self.input_delay_s)
 
-    def with_modes(self, modes: tuple[Mode, ...]) -> "ModalPlant":
+    def with_modes(self, modes: tuple[Mode, ...]) -> ModalPlant:
         return replace(self, modes=tuple(modes))
 
 

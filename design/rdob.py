@@ -24,7 +24,7 @@ import scipy.signal as sig
 
 from design.errors import DesignError
 from design.filters import ZeroPhaseFilter
-from design.lti import freqresp, gain, pure_delay, series
+from design.lti import freqresp, gain, pure_delay
 
 __all__ = [
     "RdobQ",
@@ -257,7 +257,7 @@ class DisturbanceObserver:
     rel_degree: int
 
     @classmethod
-    def for_nominal(cls, nominal: control.StateSpace, q_filter: RdobQ) -> "DisturbanceObserver":
+    def for_nominal(cls, nominal: control.StateSpace, q_filter: RdobQ) -> DisturbanceObserver:
         inv, m = nominal_inverse(nominal)
         if m != q_filter.rel_degree:
             raise DesignError(
@@ -289,12 +289,12 @@ class DisturbanceObserver:
         ``d_hat = Q (P_n^-1 (-e) - z^-m u)``) so that ``Q``'s ``~N`` states appear once.
         """
         dt = controller.dt
-        c = control.ss(controller, inputs="e", outputs="uc")
-        inv = control.ss(self.inverse, inputs="e", outputs="pe")
-        q = control.ss(self.q_filter.to_ss(dt), inputs="w", outputs="dh")
-        delay = control.ss(pure_delay(self.rel_degree, dt), inputs="u", outputs="ud")
-        u = control.summing_junction(["uc", "-dh"], "u", dt=dt)
-        w = control.summing_junction(["-pe", "-ud"], "w", dt=dt)
+        c = control.ss(controller, inputs="e", outputs="uc", name="C")
+        inv = control.ss(self.inverse, inputs="e", outputs="pe", name="Pn_inv")
+        q = control.ss(self.q_filter.to_ss(dt), inputs="w", outputs="dh", name="Q")
+        delay = control.ss(pure_delay(self.rel_degree, dt), inputs="u", outputs="ud", name="z_m")
+        u = control.summing_junction(["uc", "-dh"], "u", dt=dt, name="sum_u")
+        w = control.summing_junction(["-pe", "-ud"], "w", dt=dt, name="sum_w")
         sys = control.interconnect([c, inv, q, delay, u, w], inputs="e", outputs="u", check_unused=False)
         return control.ss(sys.A, sys.B, sys.C, sys.D, dt)
 

@@ -4,6 +4,7 @@ and back from the optimum to a design with the new Q filter."""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 from typing import Literal
 
@@ -50,9 +51,18 @@ class LoopResponses:
         if self.dual:
             self.cm = self.cm0 if self.mdob is None else self.mdob.equivalent_response(self.cm0, f, dt)
 
-    def at(self, f: np.ndarray) -> "LoopResponses":
+    def at(self, f: np.ndarray) -> LoopResponses:
         """The same design and plant on another grid."""
         return LoopResponses(self.design, self.pv_sys, self.pm_sys, f)
+
+    def for_plant(self, pv: control.StateSpace, pm: control.StateSpace | None) -> LoopResponses:
+        """The same design and grid on another plant (controller responses reused)."""
+        out = copy.copy(self)
+        out.pv_sys, out.pm_sys = pv, pm
+        out.pv = freqresp(pv, self.f)
+        if self.dual:
+            out.pm = freqresp(pm, self.f)
+        return out
 
     def sensitivity(self, cv: np.ndarray | None = None, cm: np.ndarray | None = None) -> np.ndarray:
         """Eq. (8) with the given (or the design's) controllers."""
@@ -95,11 +105,15 @@ def rdob_problem(
     gamma: float = 0.5,
     low_band_hz: float | None = None,
     nonnegative: bool = True,
+    reference: DualStageDesign | None = None,
 ) -> RdobDesignProblem:
     """Assemble the convex problem for the Q numerator of ``loop``'s RDOB.
 
     ``weight`` is the NRRO quadrature weight on ``nominal.f``; ``rro_power`` the RRO
-    power [track^2] at ``harmonics_hz``; ``gamma`` the mismatch bound.
+    power [track^2] at ``harmonics_hz``; ``gamma`` the mismatch bound; ``reference``
+    the design the waterbed and the low-band share are measured against (default
+    ``design``; a joint redesign passes the original baseline so that the limits do
+    not accumulate over its block-coordinate passes).
     """
     dt = design.dt
     dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
@@ -134,13 +148,23 @@ def rdob_problem(
 
     f = nominal.f
     s0, g, _, a, b = parts(nominal, f)
+    # Exact sensitivity (30): S(h) = S_0 (1 - g h) / (1 + beta h) for real h(w); beta
+    # from the exact S with h = 1. Approximation (31) is beta = 0. T_ym has the same
+    # denominator and the numerator a + b h above, exactly.
+    unit = with_numerator(design, loop, np.array([1.0]), "h=1")
+
+    def beta(r: LoopResponses, s0r: np.ndarray, gr: np.ndarray) -> np.ndarray:
+        s1 = LoopResponses(unit, r.pv_sys, r.pm_sys, r.f).sensitivity()
+        return s0r * (1 - gr) / s1 - 1
     N = q.period
     f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
     f_mid = f_mid[f_mid < 0.5 / dt]
     nom_mid, nom_h = nominal.at(f_mid), nominal.at(harmonics_hz)
     s0m, gm, _, _, _ = parts(nom_mid, f_mid)
     s0h, gh, _, ah, bh = parts(nom_h, harmonics_hz)
-    s_base_mid = np.abs(nom_mid.sensitivity())
+    ref = nominal if reference is None else LoopResponses(reference, nominal.pv_sys, nominal.pm_sys, f)
+    s_base_mid = np.abs(ref.at(f_mid).sensitivity())
+    beta_f, beta_m, beta_h = beta(nominal, s0, g), beta(nom_mid, s0m, gm), beta(nom_h, s0h, gh)
     # Mismatch bound on every plant: |Q M_p S0_p| <= gamma with |Q| = |g h|
     bound = np.full(f.size, np.inf)
     for r in plants:
@@ -154,17 +178,23 @@ def rdob_problem(
         f_mid=f_mid, g_mid=gm, s0_mid=s0m, s_base_mid=s_base_mid, h_bound=bound, n_taps=n_taps,
         ym_a=a if dual else None, ym_b=b if dual else None,
         ym_a_harm=ah if dual else None, ym_b_harm=bh if dual else None,
-        low_band_hz=low_band_hz, one_minus_s_base=(1 - nominal.sensitivity()) if low_band_hz is not None else None,
-        nonnegative=nonnegative,
+        low_band_hz=low_band_hz, one_minus_s_base=(1 - ref.sensitivity()) if low_band_hz is not None else None,
+        nonnegative=nonnegative, beta=beta_f, beta_mid=beta_m, beta_harm=beta_h,
     )
 
 
-def with_numerator(design: DualStageDesign, loop: Literal["vcm", "pzt"], c: np.ndarray, name: str) -> DualStageDesign:
-    """The design with the RDOB numerator ``h`` of ``loop`` set to the FIR of ``c``."""
+def with_numerator(
+    design: DualStageDesign, loop: Literal["vcm", "pzt"], c: np.ndarray | ZeroPhaseFilter, name: str
+) -> DualStageDesign:
+    """The design with the RDOB numerator ``h`` of ``loop`` set to the FIR of the
+    cosine coefficients ``c``, or to the given zero-phase filter."""
     dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
-    taps = fir_from_coefficients(c)
-    K = c.size - 1
-    h = ZeroPhaseFilter(np.array([1.0]), np.array([1.0]), taps, K, 0.0, f"convex FIR h, {2 * K + 1} taps")
+    if isinstance(c, ZeroPhaseFilter):
+        h = c
+    else:
+        taps = fir_from_coefficients(c)
+        K = c.size - 1
+        h = ZeroPhaseFilter(np.array([1.0]), np.array([1.0]), taps, K, 0.0, f"convex FIR h, {2 * K + 1} taps")
     new_q = replace(dob.q_filter, h=h)
     new_dob = replace(dob, q_filter=new_q)
     if loop == "vcm":

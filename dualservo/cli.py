@@ -1,4 +1,7 @@
-"""``dualservo run [PROBLEM.toml ...] [--out DIR] [--jobs N]`` and ``dualservo check FILE ...``.
+"""dualservo: run design problems and write their reports, or check problem files.
+
+``dualservo run [PROBLEM.toml ...] [--out DIR] [--jobs N] [--executor local|dask://HOST:PORT]``
+and ``dualservo check FILE ...``.
 
 A thin shell: parse, call, print. Exit status 0 when every problem ran and every
 constraint holds, 1 when a constraint does not hold, 2 for bad input.
@@ -32,15 +35,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if not paths:
         print("error: problems: no problem files given and none in problems/", file=sys.stderr)
         return 2
-    for path in paths:
-        if not args.quiet:
-            print(f"running {path} ...", file=sys.stderr, flush=True)
-        outcome = run_problem(path, out, jobs=args.jobs, progress=not args.quiet, cache=cache)
-        for line in outcome.errors:
-            print(line, file=sys.stderr)
-        status = max(status, outcome.status)
-        for s in outcome.summary:
-            rows.append((outcome.name, s))
+    from dualservo.executor import ExecutorError, executor
+
+    try:
+        with executor(args.executor) as threads:
+            jobs = args.jobs if threads is None else max(threads, 2)
+            for path in paths:
+                if not args.quiet:
+                    print(f"running {path} ...", file=sys.stderr, flush=True)
+                outcome = run_problem(path, out, jobs=jobs, progress=not args.quiet, cache=cache)
+                for line in outcome.errors:
+                    print(line, file=sys.stderr)
+                status = max(status, outcome.status)
+                for s in outcome.summary:
+                    rows.append((outcome.name, s))
+    except ExecutorError as exc:
+        print(f"error: --executor: {exc}", file=sys.stderr)
+        return 2
     write_index(out)
     if rows:
         _print_summary(rows)
@@ -86,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--out", default="reports", help="output folder (default: reports/)")
     run.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (default: all cores)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
+    run.add_argument("--executor", default="local",
+                     help="where sweeps run: 'local' (joblib, default) or 'dask://HOST:PORT' (a Dask scheduler)")
     run.set_defaults(func=_cmd_run)
     check = sub.add_parser("check", help="validate problem files without running them")
     check.add_argument("problems", nargs="*")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import control
 import numpy as np
 
-from design.dualstage import DualStageDesign, LoopController
+from design.dualstage import LoopController
 from design.filters import notch
 from design.plants import discretize
 from design.rdob import DisturbanceObserver
@@ -70,8 +70,13 @@ def _dob_blocks(prefix: str, dob: DisturbanceObserver, dt: float) -> dict:
                  "form": "Q = (1-alpha^N) q z^-(N-m) / (1 - alpha^N q z^-N)"}
     if q.q is not None:
         num, den = q.q.delayed_causal()
-        structure.update({"q_delayed_num": num.tolist(), "q_delayed_den": den.tolist(),
+        structure.update({"q_delayed_num": num.tolist(), "q_delayed_den": den.tolist(), "q_advance": q.q.advance,
                           "q_truncation_error": q.q.truncation_error, "q_label": q.q.label})
+    if q.h is not None:
+        num, den = q.h.delayed_causal()
+        structure.update({"form": "Q = (1-alpha^N) h z^-(N-m) / (1 - alpha^N q z^-N)",
+                          "h_delayed_num": num.tolist(), "h_delayed_den": den.tolist(), "h_advance": q.h.advance,
+                          "h_truncation_error": q.h.truncation_error, "h_label": q.h.label})
     return {
         f"{prefix}_rdob_q": {"realisation": "tf", **_tf_block(q.to_ss(dt)), "structure": structure,
                              "equation": "(36) with (37)/(38)"},

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from dualservo.build import Built, build
 from dualservo.export import closed_loop_arrays, filters_document
+from dualservo.firmware import c_header, mat_bytes, quantisation_effects
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import Problem, ProblemError, load_problem, parse_problem
 from validation.report import plotly_js_path
@@ -132,8 +133,12 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
         return Outcome(str(path), name, 2, exc.lines())
     timings.setdefault("design", 0.0)
     timings.setdefault("validation", 0.0)
-    timings["total"] = time.perf_counter() - t0
     extra_filters = result.pop("_extra_filters", None)
+    filters = filters_document(built, extra_filters)
+    t = time.perf_counter()
+    result["quantisation"] = quantisation_effects(built, filters)
+    timings["quantisation"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])
     failed |= any(not c["pass"] for c in result.get("seed_checks", []))
     doc = {
@@ -147,7 +152,9 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     files = {
         "report.html": html_text.encode(),
         "closed_loops.npz": npz_bytes(closed_loop_arrays(built)),
-        "filters.json": json_bytes(filters_document(built, extra_filters)),
+        "filters.json": json_bytes(filters),
+        "filters.mat": mat_bytes(filters, problem=name),
+        "filters.h": c_header(filters, problem=name).encode(),
         "result.json": json_bytes(doc),
     }
     _ensure_plotly(out_dir)

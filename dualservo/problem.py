@@ -8,6 +8,8 @@ carrying one ``(key, reason)`` per error, printed by the CLI as
 
 from __future__ import annotations
 
+import json
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -32,7 +34,12 @@ class ProblemError(ValueError):
         super().__init__("; ".join(f"{k}: {r}" for k, r in errors))
 
     def lines(self) -> list[str]:
-        return [f"error: {self.path}: {k}: {r}" for k, r in self.errors]
+        return [f"error: {self.path}: {_one_line(k)}: {_one_line(r)}" for k, r in self.errors]
+
+
+def _one_line(text: str) -> str:
+    """Control characters escaped (a key may hold a newline), so one error stays one line."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
 
 
 class _Strict(BaseModel):
@@ -73,6 +80,19 @@ class TimingSpec(_Strict):
     def dt(self) -> float:
         return self.sample_time_s if self.sample_time_s is not None else 60.0 / (self.rpm * self.sectors)
 
+    @model_validator(mode="after")
+    def _finite_rate(self) -> TimingSpec:
+        try:
+            rate = 1.0 / self.dt
+        except (OverflowError, ZeroDivisionError):
+            rate = math.inf
+        if not math.isfinite(rate):
+            raise ValueError(
+                f"the sample rate 1/T is not finite (rpm = {self.rpm}, sectors = {self.sectors}, "
+                f"sample_time_s = {self.sample_time_s}); give a realistic sample time"
+            )
+        return self
+
 
 class VcmPlantSpec(_Strict):
     """Full-order VCM model, eq. (1): ``K_V/s^2 + sum of modes``, ``K_V = k_v k_y``."""
@@ -98,6 +118,8 @@ class PztPlantSpec(_Strict):
 
 
 class PlantSpec(_Strict):
+    """The full-order plant the controllers are judged on: VCM and, for dual stage, PZT."""
+
     vcm: VcmPlantSpec = Field(default_factory=VcmPlantSpec)
     pzt: PztPlantSpec | None = None
 
@@ -155,7 +177,7 @@ class PztDesignSpec(_Strict):
     )
 
     @model_validator(mode="after")
-    def _lag(self) -> "PztDesignSpec":
+    def _lag(self) -> PztDesignSpec:
         if not self.lag_pole_hz < self.lag_zero_hz:
             raise ValueError("lag_pole_hz must be below lag_zero_hz for a lag compensator")
         return self
@@ -178,13 +200,15 @@ class RdobSpec(_Strict):
     )
 
     @model_validator(mode="after")
-    def _band(self) -> "RdobSpec":
+    def _band(self) -> RdobSpec:
         if self.band_hz is not None and not self.band_hz[0] < self.band_hz[1]:
             raise ValueError("band_hz: the low edge must be below the high edge")
         return self
 
 
 class DesignSpec(_Strict):
+    """The controllers: VCM, PZT (dual stage) and the RDOBs of either loop."""
+
     vcm: VcmDesignSpec = Field(default_factory=VcmDesignSpec)
     pzt: PztDesignSpec | None = None
     vcm_rdob: RdobSpec | None = None
@@ -208,6 +232,55 @@ class ValidationSpec(_Strict):
     spectrum_max_hz: PositiveFloat = Field(2000.0, description="upper end of the PES spectra in the report [Hz]")
 
 
+class RedesignSpec(_Strict):
+    """Convex frequency-sampled redesign of the RDOB numerators, and its CasADi refinement.
+
+    The structure of eq. (36) is kept, ``Q = (1 - a^N) h z^-(N-m) / (1 - a^N q z^-N)``,
+    with ``q`` the baseline's pole shaping and the numerator ``h`` the decision: a
+    zero-phase FIR with ``2 K + 1`` taps (convex), then a zero-phase IIR
+    ``G(z) G(z^-1)`` with ``G`` of order ``refine_order`` (refined). On the PZT loop
+    ``h`` is the band shaping that replaces the fixed Butterworth band-pass (38).
+    """
+
+    loops: Annotated[list[Literal["vcm", "pzt"]], Field(min_length=1, max_length=2)] = Field(
+        description="which RDOB numerators to redesign, in the order they are solved"
+    )
+    objective: Literal["pes_variance", "harmonic_attenuation"] = Field(
+        "pes_variance",
+        description="expected PES variance [track^2] (NRRO spectra + RRO harmonics), or the largest |S| at the harmonics [-]",
+    )
+    vcm_half_taps: Annotated[int, Field(ge=1, le=200)] = Field(
+        24, description="K of the VCM-loop FIR numerator: 2K+1 taps, K forward steps borrowed [samples]"
+    )
+    pzt_half_taps: Annotated[int, Field(ge=1, le=200)] = Field(
+        60, description="K of the PZT-loop FIR numerator [samples]"
+    )
+    grid_log_points: Annotated[int, Field(ge=100, le=20000)] = Field(
+        1200, description="log-spaced grid points from 1 Hz to Nyquist [-]"
+    )
+    grid_points_per_harmonic: Annotated[int, Field(ge=1, le=64)] = Field(
+        9, description="grid points around every RRO harmonic k/(N T) [-]"
+    )
+    grid_halfwidth_hz: PositiveFloat = Field(6.0, description="half-width of the dense grid around a harmonic [Hz]")
+    mismatch_gamma: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.5, description="default bound on the model-mismatch term of eq. (30) on every plant [-] "
+        "(a mismatch_bound constraint overrides it)"
+    )
+    low_band_hz: PositiveFloat = Field(720.0, description="upper edge of the band the PZT is kept out of [Hz]")
+    solver: Literal["CLARABEL", "SCS"] = Field("CLARABEL", description="conic solver of the convex problems")
+    sweeps: Annotated[int, Field(ge=1, le=5)] = Field(
+        1, description="block-coordinate passes over the loops (joint redesign) [-]"
+    )
+    refine: bool = Field(False, description="CasADi/IPOPT refinement to a low-order IIR with the exact sensitivity")
+    refine_order: Annotated[int, Field(ge=1, le=8)] = Field(
+        4, description="order of G in the refined h = G(z) G(1/z), at most 8 [-]"
+    )
+    refine_max_iter: Annotated[int, Field(ge=1, le=5000)] = Field(300, description="IPOPT iteration limit [-]")
+    refine_pole_radius: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.9, description="largest pole radius of G, so its anti-causal copy fits the borrowed delay [-]"
+    )
+
+
 class ConstraintSpec(_Strict):
     """A constraint every candidate must satisfy (CONTRACT names)."""
 
@@ -215,7 +288,7 @@ class ConstraintSpec(_Strict):
         "robust_stability", "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct", "peak_sensitivity_db",
         "waterbed_amplification_db", "pzt_low_band_share", "mismatch_bound",
     ] = Field(description="constraint name (CONTRACT: result.json)")
-    limit: float = Field(description="upper limit, in the unit of the name")
+    limit: float = Field(description="upper limit, in the unit of the name [dB, %TP or -]")
 
 
 class CandidateSpec(_Strict):
@@ -242,6 +315,7 @@ class Problem(_Strict):
     design: DesignSpec = Field(default_factory=DesignSpec)
     candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(description="at least one, exactly one baseline")
     validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
+    redesign: RedesignSpec | None = Field(None, description="the convex redesign (kind redesign)")
     constraints: list[ConstraintSpec] = Field(default_factory=list, description="checked on every candidate")
     as_written: dict[str, bool | int | float | str | list] = Field(
         default_factory=dict,
@@ -252,7 +326,7 @@ class Problem(_Strict):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True, populate_by_name=True)
 
     @model_validator(mode="after")
-    def _consistency(self) -> "Problem":
+    def _consistency(self) -> Problem:
         names = [c.name for c in self.candidates]
         if len(set(names)) != len(names):
             raise ValueError(f"candidate names must be unique, got {names}")
@@ -260,6 +334,10 @@ class Problem(_Strict):
             raise ValueError("exactly one candidate must have role = 'baseline'")
         if self.kind in ("validation", "redesign") and self.validation is None:
             raise ValueError(f"a {self.kind} problem needs a [validation] section")
+        if (self.kind == "redesign") != (self.redesign is not None):
+            raise ValueError("a [redesign] section belongs to, and is needed by, kind = 'redesign'")
+        if any(c.source != "design" for c in self.candidates) and self.kind != "redesign":
+            raise ValueError("candidates with source 'convex' or 'refined' need kind = 'redesign'")
         if len(set(c.name for c in self.constraints)) != len(self.constraints):
             raise ValueError("each constraint name may appear once")
         return self
@@ -271,7 +349,9 @@ def _dotted(loc: tuple) -> str:
         if isinstance(p, int):
             parts[-1] = f"{parts[-1]}[{p}]" if parts else f"[{p}]"
         else:
-            parts.append(str(p))
+            p = str(p)
+            # an empty or blank key, or one holding control characters, quoted as TOML writes it
+            parts.append(p if p.strip() and p.isprintable() else json.dumps(p, ensure_ascii=False))
     return ".".join(parts) if parts else "(file)"
 
 
@@ -293,6 +373,27 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
         if kept < 2:
             errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} whole "
                            "revolutions after the first 10 ms are discarded; at least 2 are needed for RPE and NRPE"))
+    if p.redesign is not None:
+        r = p.redesign
+        if len(set(r.loops)) != len(r.loops):
+            errors.append(("redesign.loops", f"each loop may appear once, got {r.loops}"))
+        for loop in r.loops:
+            if getattr(p.design, f"{loop}_rdob") is None:
+                errors.append(("redesign.loops", f"redesigning the {loop} loop needs a [design.{loop}_rdob] to start from"))
+        base = next((c for c in p.candidates if c.role == "baseline"), None)
+        for c in p.candidates:
+            if c.source == "refined" and not r.refine:
+                errors.append((f"candidates.{c.name}", "source = 'refined' needs redesign.refine = true"))
+            if c.source != "design" and base is not None and (c.stages, c.vcm_rdob, c.pzt_rdob) != (
+                    base.stages, base.vcm_rdob, base.pzt_rdob):
+                errors.append((f"candidates.{c.name}", "a convex or refined candidate has the baseline's stages and RDOBs"))
+        if r.low_band_hz >= nyq:
+            errors.append(("redesign.low_band_hz", f"{r.low_band_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
+        N = p.timing.sectors
+        for loop in r.loops:
+            K = getattr(r, f"{loop}_half_taps")
+            if K >= N - 1:
+                errors.append((f"redesign.{loop}_half_taps", f"{K} forward steps do not fit in z^-(N-m), N = {N}"))
     for name, spec in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
         if spec is not None and spec.band_hz is not None and spec.band_hz[1] >= nyq:
             errors.append((f"{name}.band_hz", f"the high edge {spec.band_hz[1]} Hz is not below Nyquist {nyq:.1f} Hz"))
@@ -347,10 +448,14 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         return data
     if not isinstance(base, str):
         raise ProblemError(str(path), [("extends", "must be the file name of a problem to start from")])
-    base_path = (path.parent / base).resolve()
+    try:
+        base_path = (path.parent / base).resolve()
+        is_file = base_path.is_file()
+    except (OSError, ValueError) as exc:  # a name too long, a NUL byte
+        raise ProblemError(str(path), [("extends", f"not a usable file name: {exc}")]) from None
     if base_path in seen or len(seen) > 8:
         raise ProblemError(str(path), [("extends", f"circular or too deep: {base}")])
-    if not base_path.is_file():
+    if not is_file:
         raise ProblemError(str(path), [("extends", f"no such problem file: {base}")])
     return _merge(_read_toml(base_path, seen + (base_path,)), data)
 

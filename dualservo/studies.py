@@ -7,6 +7,7 @@ import time
 
 from design.plants import discretize
 from dualservo.build import Built
+from dualservo.progress import steps
 from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances
 from validation.study_report import render_validation_report
 
@@ -82,7 +83,7 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
     evals: dict[str, CandidateEvaluation] = {}
     t = time.perf_counter()
     sim_seconds = 0.0
-    for c in p.candidates:
+    for c in steps(p.candidates, "validation (candidates x plants)", enabled=progress):
         ev = evaluate_candidate(
             c.name, built.candidates[c.name], built.cases, dist, period=period,
             stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate, jobs=jobs, cache=cache,

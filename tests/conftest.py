@@ -1,9 +1,13 @@
-"""Shared fixtures: the seed's sample time and models."""
+"""Shared fixtures: the seed's sample time and models, and the built seed design."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from design.plants import ModalPlant, Mode
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # Section 2 of the seed report.
 DT = 3.7879e-5
@@ -24,3 +28,12 @@ def vcm_full() -> ModalPlant:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261213)
+
+
+@pytest.fixture(scope="session")
+def built():
+    """The reconstructed seed design (problems/seed_reproduction.toml), built once."""
+    from dualservo.build import build
+    from dualservo.problem import load_problem
+
+    return build(load_problem(ROOT / "problems" / "seed_reproduction.toml"))

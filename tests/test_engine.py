@@ -10,19 +10,12 @@ import pytest
 
 from design.lti import freqresp
 from design.plants import discretize
-from dualservo.build import build
-from dualservo.problem import load_problem
 from validation.disturbances import DisturbanceModel, generate
 from validation.engine import simulate
 from validation.metrics import case_metrics, metrics_from_series
 from validation.spectral import nrro_variance, variance_grid
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def built():
-    return build(load_problem(ROOT / "problems" / "seed_reproduction.toml"))
 
 
 @pytest.mark.parametrize("name", ["dual_stage_rdob"])

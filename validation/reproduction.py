@@ -9,10 +9,10 @@ import numpy as np
 
 from design.dualstage import DualStageDesign
 from design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
-from design.lqg_ltr import lqg_ltr
 from design.loop import decoupled_sensitivity
+from design.lqg_ltr import lqg_ltr
 from design.lti import freqresp, series
-from design.margins import Margins, margins
+from design.margins import Margins
 from design.plants import ModalPlant, discretize
 from design.rdob import rdob_q_filter
 from validation import seed_reference as ref

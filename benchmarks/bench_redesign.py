@@ -1,0 +1,58 @@
+"""Solve time of the convex Q-filter problem against grid size and FIR length, and of
+the CasADi refinement against the order of G; printed as tables (one run, this machine).
+
+    .venv/bin/python benchmarks/bench_redesign.py
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from design.convex import cosine_basis, solve_rdob_q
+from design.refine import refine_numerator
+from dualservo.build import build
+from dualservo.problem import _read_toml, parse_problem
+from dualservo.redesign import loop_problem, prepare
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def instance(n_log: int, per_harmonic: int, half_taps: int):
+    path = ROOT / "problems" / "redesign_vcm_q.toml"
+    data = _read_toml(path, (path.resolve(),))
+    data["redesign"].update({"grid_log_points": n_log, "grid_points_per_harmonic": per_harmonic,
+                             "vcm_half_taps": half_taps})
+    b = build(parse_problem(data, str(path)), str(path))
+    prep = prepare(b)
+    return b, prep, loop_problem(b, prep, b.candidates[b.baseline_name], "vcm")
+
+
+def main() -> None:
+    print("Convex VCM-loop Q problem (Clarabel; waterbed 1 dB, peak 10 dB, mismatch on 54 plants, stroke)")
+    print(f"{'grid points':>11} {'FIR taps':>8} {'variables':>9} {'solve [s]':>9} {'wall [s]':>8} {'iters':>5}")
+    for n_log, per in ((300, 3), (1200, 9), (3000, 15)):
+        for K in (8, 24, 48):
+            b, prep, pb = instance(n_log, per, K)
+            t = time.perf_counter()
+            r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, stroke_3sigma_track=0.197,
+                             stroke_peak_track=0.197)
+            wall = time.perf_counter() - t
+            print(f"{pb.f_hz.size:>11} {2 * K + 1:>8} {K + 1:>9} {r.solve_time_s:>9.3f} {wall:>8.2f} {r.iterations:>5}")
+    print()
+    print("CasADi/IPOPT refinement (limited-memory Hessian) on the 1200-point grid, from the 49-tap convex optimum")
+    print(f"{'order of G':>10} {'wall [s]':>8} {'iters':>5} {'status':>28} {'kept':>5}")
+    b, prep, pb = instance(1200, 9, 24)
+    r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0)
+    point = tuple(cosine_basis(f, b.dt, pb.n_taps) @ r.coefficients for f in (pb.f_hz, pb.f_harm, pb.f_mid))
+    for order in (2, 4, 6, 8):
+        res = refine_numerator(pb, point, order=order, r_max=0.9, waterbed_db=1.0, peak_sensitivity_db=10.0,
+                               max_iter=150)
+        print(f"{order:>10} {res.solve_time_s:>8.2f} {res.iterations:>5} {res.status:>28} {str(res.accepted):>5}")
+    print(f"\nPES3σ predicted [%TP]: convex {300 * np.sqrt(r.achieved['pes_variance']):.3f}")
+
+
+if __name__ == "__main__":
+    main()

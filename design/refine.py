@@ -1,0 +1,259 @@
+"""CasADi/IPOPT refinement of an RDOB numerator to a low-order stable IIR.
+
+The convex optimum ``h`` is a long zero-phase FIR. The refinement looks for
+``h = G(z) G(1/z)`` (real and non-negative on the unit circle, ``|G|^2``) with ``G``
+of order ``n <= 8`` as second-order sections, poles inside radius ``r_max``, on the
+exact sensitivity (30) ``S = S_0 (1 - g h) / (1 + beta h)`` rather than its
+approximation, under the convex problem's limits:
+
+    min  sum_i w_i |S_i|^2 + sum_k p_k |S(f_k)|^2
+    s.t. |S_mid| <= 10^(wb/20) |S_base,mid|,  |S| <= 10^(peak/20),
+         0 <= h <= min(1, h_bound)  (mismatch term of (30) on every plant),
+         PZT stroke 3 sigma and RRO peak, low-band share  (as in design.convex).
+
+It is not convex: IPOPT is started from a least-squares fit of ``|G|^2`` to the
+convex ``h`` and the result is kept only if it is feasible and no worse than that
+start; otherwise the start is returned and the report says so.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.signal as sig
+
+from design.convex import RdobDesignProblem, evaluate_h
+
+__all__ = ["IirNumerator", "RefineResult", "refine_numerator", "fit_numerator"]
+
+
+@dataclass(frozen=True)
+class IirNumerator:
+    """``G = k prod_j (1 + c1_j z^-1 + c2_j z^-2) / (1 - 2 r_j cos(t_j) z^-1 + r_j^2 z^-2)``
+    (a last first-order section ``(1 + c1 z^-1) / (1 - r z^-1)`` when ``n`` is odd)."""
+
+    order: int
+    x: np.ndarray  # [k, (c1, c2, r, t) per pair, (c1, r) if odd]
+
+    @property
+    def sos(self) -> np.ndarray:
+        """Second-order sections ``[b0 b1 b2 1 a1 a2]`` of ``G``, gain in the first."""
+        k, rest = self.x[0], self.x[1:]
+        rows = []
+        for j in range(self.order // 2):
+            c1, c2, r, t = rest[4 * j: 4 * j + 4]
+            rows.append([1.0, c1, c2, 1.0, -2 * r * np.cos(t), r * r])
+        if self.order % 2:
+            c1, r = rest[-2:]
+            rows.append([1.0, c1, 0.0, 1.0, -r, 0.0])
+        sos = np.array(rows, float)
+        sos[0, :3] *= k
+        return sos
+
+    def ba(self) -> tuple[np.ndarray, np.ndarray]:
+        return sig.sos2tf(self.sos)
+
+    def response(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
+        """``h = |G|^2`` on ``f_hz``."""
+        _, g = sig.sosfreqz(self.sos, worN=2 * np.pi * np.asarray(f_hz) * dt)
+        return np.abs(g) ** 2
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    numerator: IirNumerator
+    start: IirNumerator
+    objective: float  # exact, at the returned numerator
+    start_objective: float
+    convex_objective: float  # exact, at the convex FIR optimum
+    status: str  # IPOPT's return status
+    accepted: bool  # False: IPOPT's point was infeasible or worse; the start is returned
+    start_feasible: bool
+    iterations: int
+    solve_time_s: float
+    achieved: dict[str, float]
+    start_achieved: dict[str, float]
+
+
+CAP_TOL = 5e-4  # relative, inside the pipeline's back-off of the mismatch bound
+
+
+def _dm(v) -> ca.DM:
+    """A real numpy vector as a CasADi column (numpy * SX would broadcast wrongly)."""
+    return ca.DM(np.asarray(v, float).reshape(-1, 1))
+
+
+def _h_expr(x, order: int, w: np.ndarray):
+    """``|G(e^jw)|^2`` as a CasADi expression of the parameters ``x``."""
+    cw, sw, c2w, s2w = (_dm(v) for v in (np.cos(w), np.sin(w), np.cos(2 * w), np.sin(2 * w)))
+    h = x[0] ** 2 * ca.DM.ones(w.size, 1)
+    for j in range(order // 2):
+        c1, c2, r, t = x[1 + 4 * j], x[2 + 4 * j], x[3 + 4 * j], x[4 + 4 * j]
+        nr, ni = 1 + c1 * cw + c2 * c2w, -(c1 * sw + c2 * s2w)
+        a1, a2 = -2 * r * ca.cos(t), r * r
+        dr, di = 1 + a1 * cw + a2 * c2w, -(a1 * sw + a2 * s2w)
+        h = h * (nr**2 + ni**2) / (dr**2 + di**2)
+    if order % 2:
+        c1, r = x[-2], x[-1]
+        h = h * ((1 + c1 * cw) ** 2 + (c1 * sw) ** 2) / ((1 - r * cw) ** 2 + (r * sw) ** 2)
+    return h
+
+
+def _bounds(order: int, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = [-10.0], [10.0]
+    for _ in range(order // 2):
+        lo += [-4.0, -4.0, 0.0, 0.0]
+        hi += [4.0, 4.0, r_max, np.pi]
+    if order % 2:
+        lo += [-4.0, -r_max]
+        hi += [4.0, r_max]
+    return np.array(lo), np.array(hi)
+
+
+def _initial(order: int, r_max: float, f_peak_hz: float, dt: float, lowpass: bool) -> np.ndarray:
+    """Poles spread around the frequency where the target is largest; zeros at
+    ``z = -1`` (low-pass target) or at ``z = +-1`` (band-pass target)."""
+    x = [1.0]
+    t0 = 2 * np.pi * f_peak_hz * dt
+    c1, c2 = (2.0, 1.0) if lowpass else (0.0, -1.0)
+    for j in range(order // 2):
+        x += [c1, c2, 0.8 * r_max, float(np.clip(max(t0, 0.1) * (1 + 0.5 * j), 0.05, np.pi - 0.05))]
+    if order % 2:
+        x += [1.0, 0.8 * r_max]
+    return np.array(x)
+
+
+def _ipopt(nlp: dict, x0, lbx, ubx, lbg, ubg, max_iter: int, *, warm: bool = False):
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8,
+            "ipopt.acceptable_tol": 1e-5, "ipopt.sb": "yes", "ipopt.hessian_approximation": "limited-memory"}
+    if warm:
+        # Started at a feasible point with active constraints: do not push it off them.
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-9,
+                     "ipopt.bound_frac": 1e-9, "ipopt.warm_start_bound_push": 1e-9,
+                     "ipopt.warm_start_mult_bound_push": 1e-9})
+    solver = ca.nlpsol("refine", "ipopt", nlp, opts)
+    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    st = solver.stats()
+    return np.asarray(sol["x"]).ravel(), st.get("return_status", "unknown"), int(st.get("iter_count", 0))
+
+
+def fit_numerator(pb: RdobDesignProblem, h_target: np.ndarray, order: int, r_max: float, *, max_iter: int = 500) -> IirNumerator:
+    """Least-squares fit of ``|G|^2`` to ``h_target`` on the main grid under the cap
+    ``h <= min(1, h_bound)`` (the warm start)."""
+    w = 2 * np.pi * pb.f_hz * pb.dt
+    x = ca.SX.sym("x", 1 + 4 * (order // 2) + 2 * (order % 2))
+    h = _h_expr(x, order, w)
+    err = h - _dm(h_target)
+    lo, hi = _bounds(order, r_max)
+    lowpass = h_target[0] >= 0.5 * float(np.max(h_target))
+    x0 = _initial(order, r_max, float(pb.f_hz[np.argmax(h_target)]), pb.dt, lowpass)
+    h0 = IirNumerator(order, x0).response(pb.f_hz, pb.dt)
+    x0[0] = np.sqrt(float(np.max(h_target)) / max(float(np.max(h0)), 1e-12))
+    cap = np.minimum(1.0, pb.h_bound)
+    xs, _, _ = _ipopt({"x": x, "f": ca.sumsqr(err) / w.size, "g": h / _dm(cap * (1 - CAP_TOL))}, x0, lo, hi,
+                      np.full(w.size, -np.inf), np.ones(w.size), max_iter)
+    return IirNumerator(order, xs)
+
+
+def _exact_parts(pb: RdobDesignProblem, h, hh, hm):
+    """|S|^2 on the three grids and |T_ym|^2 on the main and harmonic grids, exact (30)."""
+    def abs2(re, im):
+        return re**2 + im**2
+
+    def ratio2(a, b, beta, hx):  # |a + b h|^2 / |1 + beta h|^2 with h real
+        a, b, beta = np.asarray(a, complex), np.asarray(b, complex), np.asarray(beta, complex)
+        num = abs2(_dm(a.real) + _dm(b.real) * hx, _dm(a.imag) + _dm(b.imag) * hx)
+        return num / abs2(1 + _dm(beta.real) * hx, _dm(beta.imag) * hx)
+
+    s2 = ratio2(pb.s0, -pb.s0 * pb.g, pb.beta, h)
+    sh2 = ratio2(pb.s0_harm, -pb.s0_harm * pb.g_harm, pb.beta_harm, hh)
+    sm2 = ratio2(pb.s0_mid, -pb.s0_mid * pb.g_mid, pb.beta_mid, hm)
+    t2 = th2 = None
+    if pb.ym_a is not None:
+        t2 = ratio2(pb.ym_a + 0j, pb.ym_b + 0j, pb.beta, h)
+        th2 = ratio2(pb.ym_a_harm + 0j, pb.ym_b_harm + 0j, pb.beta_harm, hh)
+    return s2, sh2, sm2, t2, th2
+
+
+def refine_numerator(
+    pb: RdobDesignProblem,
+    h_convex: tuple[np.ndarray, np.ndarray, np.ndarray],
+    *,
+    order: int,
+    r_max: float,
+    objective: str = "pes_variance",
+    waterbed_db: float | None = None,
+    peak_sensitivity_db: float | None = None,
+    stroke_3sigma_track: float | None = None,
+    stroke_peak_track: float | None = None,
+    low_band_share: float | None = None,
+    max_iter: int = 300,
+) -> RefineResult:
+    """Refine to ``|G|^2`` of order ``order`` (see the module docstring)."""
+    t0 = time.perf_counter()
+    conv = evaluate_h(pb, *h_convex, exact=True)
+    start = fit_numerator(pb, h_convex[0], order, r_max)
+    grids = (pb.f_hz, pb.f_harm, pb.f_mid)
+
+    def values(num: IirNumerator) -> dict[str, float]:
+        return evaluate_h(pb, *(num.response(f, pb.dt) for f in grids), exact=True)
+
+    key = "pes_variance" if objective == "pes_variance" else "harmonic_max_abs_s"
+    x = ca.SX.sym("x", start.x.size)
+    h, hh, hm = (_h_expr(x, order, 2 * np.pi * f * pb.dt) for f in grids)
+    s2, sh2, sm2, t2, th2 = _exact_parts(pb, h, hh, hm)
+    scale = 1.0 / max(conv[key] ** (1 if key == "pes_variance" else 2), 1e-30)
+    if objective == "pes_variance":
+        f_obj = scale * (ca.dot(_dm(pb.weight), s2) + ca.dot(_dm(pb.p_harm), sh2))
+    else:
+        f_obj = scale * ca.mmax(sh2)
+    g, lbg, ubg = [], [], []
+
+    def add(expr, upper):
+        # Normalised to expr / upper <= 1 so that IPOPT sees every constraint at O(1).
+        up = np.broadcast_to(np.asarray(upper, float), (expr.shape[0],)).copy()
+        g.append(expr / _dm(up))
+        lbg.append(np.full(expr.shape[0], -np.inf))
+        ubg.append(np.ones(expr.shape[0]))
+
+    cap = np.minimum(1.0, pb.h_bound)
+    add(h, cap)
+    if waterbed_db is not None:
+        add(sm2, (10 ** (waterbed_db / 20) * pb.s_base_mid) ** 2)
+    if peak_sensitivity_db is not None:
+        add(s2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
+    if t2 is not None:
+        var3 = 9 * ca.dot(_dm(pb.weight), t2)
+        if stroke_3sigma_track is not None:
+            add(ca.vertcat(var3), stroke_3sigma_track**2)
+        if stroke_peak_track is not None:
+            peak = ca.dot(_dm(np.sqrt(2 * pb.p_harm)), ca.sqrt(th2 + 1e-30)) + ca.sqrt(var3 + 1e-30)
+            add(ca.vertcat(peak), stroke_peak_track)
+        if low_band_share is not None and pb.low_band_hz is not None:
+            sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
+            add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)
+    G = ca.vertcat(*g)
+    lo, hi = _bounds(order, r_max)
+    xs, status, iters = _ipopt({"x": x, "f": f_obj, "g": G}, start.x, lo, hi, np.concatenate(lbg),
+                               np.concatenate(ubg), max_iter, warm=True)
+    cand = IirNumerator(order, xs)
+    got, began = values(cand), values(start)
+    limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
+              "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
+              "pzt_low_band_share": low_band_share}
+
+    def feasible(v: dict[str, float], num: IirNumerator) -> bool:
+        ok = all(v.get(k, -np.inf) <= lim + 1e-6 * max(1.0, abs(lim)) for k, lim in limits.items() if lim is not None)
+        hv = num.response(pb.f_hz, pb.dt)
+        return ok and bool(np.all(hv <= cap * (1 + CAP_TOL)))
+
+    start_ok = feasible(began, start)
+    # IPOPT's point is kept when it is feasible and no worse than the start, whatever its
+    # return status (reported); otherwise the start is returned.
+    accepted = bool(np.all(np.isfinite(xs))) and feasible(got, cand) and (not start_ok or got[key] <= began[key])
+    num, val = (cand, got) if accepted else (start, began)
+    return RefineResult(num, start, val[key], began[key], conv[key], status, accepted, start_ok, iters,
+                        time.perf_counter() - t0, val, began)

@@ -1,0 +1,1239 @@
+"""Firmware-ready export of filters.json: ``filters.mat`` for MATLAB/Simulink users and
+``filters.h`` (C99, every filter as second-order sections in double, Q15 and Q31), and
+what quantising the coefficients does to the responses, to ``|S|`` and to the margins.
+
+Every block of filters.json becomes ``gain * z^-delay * prod_i H_i(z)`` with sections
+
+    H_i(z) = (b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2),
+    y[n] = b0 x[n] + b1 x[n-1] + b2 x[n-2] - a1 y[n-1] - a2 y[n-2],
+
+each section's numerator scaled to ``max |b_i| = 1`` (its scale moves into ``gain``). The
+RDOB Q filter of eq. (36) is not expanded into its ~N-order polynomial: it is exported
+by its structure (``alpha``, ``N``, ``m``, the short zero-phase ``q`` as FIR taps over
+all-pole sections, and the two delay-line lengths), as the simulator's ring buffers
+implement it.
+
+Fixed point ``Qf`` (``f = 15``: int16, ``f = 31``: int32): a coefficient ``c`` is stored
+as an integer ``q`` and a shift ``s`` with ``c ~ q 2^(s - f)``; ``s`` is the smallest
+integer for which ``|q| <= 2^f - 1``, ``q`` is ``c 2^(f - s)`` rounded to nearest (ties
+away from zero) and saturated to ``[-2^f, 2^f - 1]``. A section shares one shift (its
+``|a1|`` is up to 2, so with ``max |b| = 1`` the usual shift is 1: Q14 / Q30 storage);
+FIR taps share one shift per array; every scalar (gain, ``alpha^N``) has its own.
+
+Only coefficient quantisation is analysed; signal round-off and overflow depend on the
+firmware's scaling and are not.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.io
+import scipy.signal as sig
+
+from design.dualstage import DualStageDesign
+from design.loop import decoupled_sensitivity
+from design.lti import freqresp
+from design.margins import margin_grid, margins
+from design.plants import discretize
+from design.rdob import equivalent_controller_response
+from dualservo.build import Built
+
+__all__ = [
+    "FirmwareError",
+    "FIXED_POINT_BITS",
+    "FixedPoint",
+    "fixed_point",
+    "SosBlock",
+    "RdobBlock",
+    "firmware_blocks",
+    "doc_response",
+    "response_errors",
+    "unstable_sections",
+    "matlab_name",
+    "mat_bytes",
+    "c_header",
+    "quantisation_effects",
+]
+
+Format = Literal["float", "q15", "q31"]
+FIXED_POINT_BITS = {"q15": 15, "q31": 31}
+_C_TYPES = {"q15": "int16_t", "q31": "int32_t"}
+# A block whose sections reproduce its filters.json realisation worse than this is refused.
+_CONVERSION_TOLERANCE = 1e-6
+
+
+class FirmwareError(ValueError):
+    """A filters.json block that cannot be exported as second-order sections."""
+
+
+# --------------------------------------------------------------------------- fixed point
+
+
+@dataclass(frozen=True)
+class FixedPoint:
+    """Integers ``q`` with one shift: ``value ~ q * 2**(shift - frac_bits)``.
+
+    Attributes
+    ----------
+    q : ndarray of int64
+        Rounded (to nearest, ties away from zero) and saturated to
+        ``[-2^frac_bits, 2^frac_bits - 1]``.
+    shift : int
+        Smallest integer for which the largest ``|value|`` fits.
+    frac_bits : int
+        15 (int16 storage) or 31 (int32).
+    """
+
+    q: np.ndarray
+    shift: int
+    frac_bits: int
+
+    @property
+    def value(self) -> np.ndarray:
+        """The stored numbers as reals (what the firmware computes with)."""
+        return self.q.astype(float) * 2.0 ** (self.shift - self.frac_bits)
+
+
+def fixed_point(values: np.ndarray | float, frac_bits: int) -> FixedPoint:
+    """Quantise ``values`` with one shift (see the module docstring for the format)."""
+    v = np.asarray(values, float)
+    if not np.all(np.isfinite(v)):
+        raise FirmwareError(f"cannot quantise non-finite coefficients {v}")
+    top = 2**frac_bits - 1
+    biggest = float(np.max(np.abs(v))) if v.size else 0.0
+    shift = 0 if biggest == 0 else int(np.frexp(biggest)[1])
+    while _round_half_away(biggest * 2.0 ** (frac_bits - shift)) > top:
+        shift += 1
+    q = np.clip(_round_half_away(v * 2.0 ** (frac_bits - shift)), -top - 1, top).astype(np.int64)
+    return FixedPoint(q, shift, frac_bits)
+
+
+def _round_half_away(x):
+    return np.sign(x) * np.floor(np.abs(x) + 0.5)
+
+
+# --------------------------------------------------------------------------- blocks as sections
+
+
+@dataclass(frozen=True)
+class SosBlock:
+    """``gain * z^-delay_samples * prod_i H_i(z)``, sections ``[b0, b1, b2, a1, a2]``.
+
+    Attributes
+    ----------
+    name : str
+        The filters.json block name.
+    gain : float
+        Overall gain (the numerators are scaled to ``max |b| = 1``).
+    delay_samples : int
+        Pure delay [samples], the block's own plus any its realisation implied.
+    sections : (n_sections, 5) ndarray
+        ``[b0, b1, b2, a1, a2]`` per section, ``a0 = 1``; a pure gain has one unit section.
+    source : str
+        The filters.json realisation it came from.
+    """
+
+    name: str
+    gain: float
+    delay_samples: int
+    sections: np.ndarray
+    source: str
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def fixed(self, fmt: Literal["q15", "q31"]) -> tuple[FixedPoint, list[FixedPoint]]:
+        """The gain and every section in ``fmt`` (one shift per section)."""
+        bits = FIXED_POINT_BITS[fmt]
+        return fixed_point(self.gain, bits), [fixed_point(row, bits) for row in self.sections]
+
+    def coefficients(self, fmt: Format = "float") -> tuple[float, np.ndarray]:
+        """``(gain, sections)`` as the firmware in ``fmt`` has them."""
+        if fmt == "float":
+            return self.gain, self.sections
+        if fmt not in self._cache:
+            g, rows = self.fixed(fmt)
+            self._cache[fmt] = (float(g.value), np.array([r.value for r in rows]))
+        return self._cache[fmt]
+
+    def response(self, f_hz: np.ndarray, dt: float, fmt: Format = "float") -> np.ndarray:
+        """Frequency response on ``f_hz`` [Hz] with the coefficients of ``fmt``."""
+        g, s = self.coefficients(fmt)
+        return g * _delay(f_hz, dt, self.delay_samples) * _sections_response(s, f_hz, dt)
+
+    def pole_radii(self, fmt: Format = "float") -> np.ndarray:
+        """Largest pole modulus of each section, shape (n_sections,)."""
+        return _pole_radii(self.coefficients(fmt)[1])
+
+
+@dataclass(frozen=True)
+class RdobBlock:
+    """The enhanced RDOB's Q filter by its structure (eq. (36), design/rdob.py ``RdobQ``):
+
+    ``d_hat[k] = alpha^N (n_q/d_q) d_hat[k - D_q] + (1 - alpha^N) (n_h/d_h) w[k - D_h]``,
+
+    i.e. ``Q = (1 - alpha^N) z^-D_h (n_h/d_h) / (1 - alpha^N z^-D_q n_q/d_q)`` with
+    ``D_q = N - advance_q``, ``D_h = N - m - advance_h``; ``n_q``, ``n_h`` are FIR taps,
+    ``d_q``, ``d_h`` all-pole sections. ``h`` is ``q`` unless filters.json gives it.
+    """
+
+    name: str
+    alpha: float
+    period: int
+    rel_degree: int
+    advance_q: int
+    advance_h: int
+    q_taps: np.ndarray
+    q_den: SosBlock
+    h_taps: np.ndarray | None = None
+    h_den: SosBlock | None = None
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def alpha_n(self) -> float:
+        return self.alpha**self.period
+
+    @property
+    def delay_q(self) -> int:
+        return self.period - self.advance_q
+
+    @property
+    def delay_h(self) -> int:
+        return self.period - self.rel_degree - self.advance_h
+
+    def scalars(self, fmt: Format = "float") -> tuple[float, float]:
+        """``(alpha^N, 1 - alpha^N)`` as the firmware in ``fmt`` has them."""
+        pair = (self.alpha_n, 1.0 - self.alpha_n)
+        if fmt == "float":
+            return pair
+        if ("scalars", fmt) not in self._cache:
+            self._cache["scalars", fmt] = tuple(
+                float(fixed_point(v, FIXED_POINT_BITS[fmt]).value) for v in pair
+            )
+        return self._cache["scalars", fmt]
+
+    def taps(self, which: Literal["q", "h"], fmt: Format = "float") -> np.ndarray:
+        t = self.q_taps if which == "q" or self.h_taps is None else self.h_taps
+        if fmt == "float":
+            return t
+        if (which, fmt) not in self._cache:
+            self._cache[which, fmt] = fixed_point(t, FIXED_POINT_BITS[fmt]).value
+        return self._cache[which, fmt]
+
+    def q_response(self, f_hz: np.ndarray, dt: float, fmt: Format = "float") -> np.ndarray:
+        """``n_q / d_q`` (the causal, delayed ``q``)."""
+        return _fir_response(self.taps("q", fmt), f_hz, dt) * self.q_den.response(f_hz, dt, fmt)
+
+    def h_response(self, f_hz: np.ndarray, dt: float, fmt: Format = "float") -> np.ndarray:
+        if self.h_taps is None:
+            return self.q_response(f_hz, dt, fmt)
+        return _fir_response(self.taps("h", fmt), f_hz, dt) * self.h_den.response(f_hz, dt, fmt)
+
+    def response(self, f_hz: np.ndarray, dt: float, fmt: Format = "float") -> np.ndarray:
+        """``Q`` on ``f_hz`` [Hz] with the coefficients of ``fmt``."""
+        a_n, one_minus = self.scalars(fmt)
+        num = one_minus * _delay(f_hz, dt, self.delay_h) * self.h_response(f_hz, dt, fmt)
+        return num / (1 - a_n * _delay(f_hz, dt, self.delay_q) * self.q_response(f_hz, dt, fmt))
+
+    def comb_loop_gain(self, f_hz: np.ndarray, dt: float, fmt: Format = "float") -> float:
+        """``max |alpha^N n_q/d_q|`` on ``f_hz``: below 1 (and stable ``d_q``) the
+        recursion on ``d_hat`` is stable by the small-gain theorem."""
+        return float(np.max(np.abs(self.scalars(fmt)[0] * self.q_response(f_hz, dt, fmt))))
+
+    def pole_radii(self, fmt: Format = "float") -> np.ndarray:
+        dens = [self.q_den] + ([self.h_den] if self.h_den is not None else [])
+        return np.concatenate([d.pole_radii(fmt) for d in dens])
+
+
+def _delay(f_hz: np.ndarray, dt: float, n: int) -> np.ndarray:
+    return np.exp(-2j * np.pi * np.asarray(f_hz, float) * dt * n)
+
+
+def _fir_response(taps: np.ndarray, f_hz: np.ndarray, dt: float) -> np.ndarray:
+    zi = _delay(f_hz, dt, 1)
+    return np.polyval(np.asarray(taps, float)[::-1], zi)
+
+
+def _sections_response(sections: np.ndarray, f_hz: np.ndarray, dt: float) -> np.ndarray:
+    zi = _delay(f_hz, dt, 1)
+    h = np.ones(zi.shape, complex)
+    for b0, b1, b2, a1, a2 in sections:
+        h *= (b0 + zi * (b1 + zi * b2)) / (1 + zi * (a1 + zi * a2))
+    return h
+
+
+def _pole_radii(sections: np.ndarray) -> np.ndarray:
+    return np.array([max(np.abs(np.roots([1.0, a1, a2])), default=0.0) for *_, a1, a2 in sections])
+
+
+def _zpk_sections(z: np.ndarray, p: np.ndarray, k: float) -> tuple[float, np.ndarray]:
+    """``(gain, sections)`` of ``k prod(z - z_i)/prod(z - p_i)`` with ``len(z) == len(p)``."""
+    # roots that are exactly 0 come back as ~1e-20 (ss2zpk) or, double, ~1e-8 (np.roots); a
+    # root below 1e-7 changes a coefficient by less than a Q31 step, so it is made 0 and cancels
+    z, p = ([0j if abs(r) < 1e-7 else complex(r) for r in np.asarray(v, complex)] for v in (z, p))
+    # a zero and a pole both exactly at the origin cancel; they would only make unit sections
+    while 0 in z and 0 in p:
+        z.remove(0)
+        p.remove(0)
+    if not p:
+        return float(k), np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
+    sos = sig.zpk2sos(np.array(z), np.array(p), k)
+    return _normalise_sections(sos)
+
+
+def _normalise_sections(sos: np.ndarray) -> tuple[float, np.ndarray]:
+    """Divide by ``a0`` and scale each numerator to ``max |b| = 1``."""
+    sos = np.asarray(sos, float).reshape(-1, 6)
+    gain, rows = 1.0, []
+    for b0, b1, b2, a0, a1, a2 in sos:
+        b = np.array([b0, b1, b2]) / a0
+        scale = float(np.max(np.abs(b)))
+        if scale == 0:
+            return 0.0, np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
+        gain *= scale
+        rows.append([*(b / scale), a1 / a0, a2 / a0])
+    return gain, np.array(rows)
+
+
+def _tf_zpk(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Zeros, poles (in ``z``, equal in number), gain and pure delay of ``num(z^-1)/den(z^-1)``."""
+    num, den = (
+        np.trim_zeros(np.asarray(num, float), "b"),
+        np.trim_zeros(np.asarray(den, float), "b"),
+    )
+    if not den.size or den[0] == 0:
+        raise FirmwareError(
+            f"the denominator {den.tolist()} must have a non-zero first coefficient"
+        )
+    nz = np.flatnonzero(num)
+    if not nz.size:
+        return np.array([]), np.array([]), 0.0, 0
+    delay = int(nz[0])
+    num = num[delay:]
+    # num(z^-1)/den(z^-1) = (n0/d0) z^(len den - len num) prod(z - z_i)/prod(z - p_i)
+    zeros, poles = np.roots(num), np.roots(den)
+    extra = den.size - num.size
+    zeros = np.concatenate([zeros, np.zeros(max(extra, 0))])
+    poles = np.concatenate([poles, np.zeros(max(-extra, 0))])
+    return zeros, poles, num[0] / den[0], delay
+
+
+def _ss_zpk(A, B, C, D) -> tuple[np.ndarray, np.ndarray, float, int]:
+    A = np.asarray(A, float).reshape(len(A), -1) if len(A) else np.zeros((0, 0))
+    if A.size == 0:
+        return np.array([]), np.array([]), float(np.asarray(D, float).item()), 0
+    zeros, poles, k = sig.ss2zpk(
+        A, np.asarray(B, float), np.asarray(C, float), np.asarray(D, float)
+    )
+    zeros, k = np.atleast_1d(zeros), float(np.squeeze(k))
+    # relative degree r: k prod(z - z_i)/prod(z - p_i) = z^-r k z^r prod(z - z_i)/prod(z - p_i)
+    r = poles.size - zeros.size
+    return np.concatenate([zeros, np.zeros(r)]), poles, k, r
+
+
+def doc_response(block: dict, f_hz: np.ndarray) -> np.ndarray:
+    """A filters.json block's frequency response on ``f_hz`` [Hz], from its own realisation."""
+    dt = float(block["sample_time_s"])
+    kind = block["realisation"]
+    if kind == "ss":
+        h = _ss_response(block["A"], block["B"], block["C"], block["D"], f_hz, dt)
+    elif kind == "tf":
+        h = _fir_response(block["num"], f_hz, dt) / _fir_response(block["den"], f_hz, dt)
+    elif kind == "sos":
+        s = np.asarray(block["sos"], float).reshape(-1, 6)
+        h = _sections_response(
+            np.column_stack([s[:, :3] / s[:, 3:4], s[:, 4:] / s[:, 3:4]]), f_hz, dt
+        )
+    elif kind == "fir":
+        h = _fir_response(_fir_taps(block), f_hz, dt)
+    else:
+        raise FirmwareError(f"unknown realisation {kind!r}; expected 'ss', 'tf', 'sos' or 'fir'")
+    return h * _delay(f_hz, dt, int(block.get("delay_samples", 0)))
+
+
+def _ss_response(A, B, C, D, f_hz: np.ndarray, dt: float) -> np.ndarray:
+    """``C (zI - A)^-1 B + D`` of a small SISO block by batched solves (cheaper than
+    python-control for the single frequencies a margin refinement asks for)."""
+    f = np.atleast_1d(np.asarray(f_hz, float))
+    d = float(np.asarray(D, float).item())
+    A = np.asarray(A, float)
+    if A.size == 0:
+        return np.full(f.shape, d, complex)
+    n = A.shape[0]
+    B, C = np.asarray(B, float).reshape(n, 1), np.asarray(C, float).reshape(1, n)
+    z = np.exp(2j * np.pi * f * dt)
+    x = np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (f.size, n, 1)))
+    return (C @ x)[:, 0, 0] + d
+
+
+def _fir_taps(block: dict) -> np.ndarray:
+    for key in ("taps", "num", "b"):
+        if key in block:
+            return np.asarray(block[key], float)
+    raise FirmwareError(f"a 'fir' block needs 'taps'; it has {sorted(block)}")
+
+
+def _sos_block(name: str, block: dict) -> SosBlock:
+    kind = block["realisation"]
+    delay = int(block.get("delay_samples", 0))
+    if kind == "sos":
+        gain, sections = _normalise_sections(block["sos"])
+        return SosBlock(name, gain, delay, sections, kind)
+    if kind == "ss":
+        z, p, k, extra = _ss_zpk(block["A"], block["B"], block["C"], block["D"])
+    elif kind == "tf":
+        z, p, k, extra = _tf_zpk(block["num"], block["den"])
+    elif kind == "fir":
+        z, p, k, extra = _tf_zpk(_fir_taps(block), [1.0])
+    else:
+        raise FirmwareError(
+            f"block {name}: unknown realisation {kind!r}; expected 'ss', 'tf', 'sos' or 'fir'"
+        )
+    gain, sections = _zpk_sections(z, p, k)
+    return SosBlock(name, gain, delay + extra, sections, kind)
+
+
+def _all_pole(name: str, den: np.ndarray) -> SosBlock:
+    den = np.asarray(den, float)
+    z, p, k, _ = _tf_zpk(np.array([1.0]), den)
+    gain, sections = _zpk_sections(z, p, k)
+    return SosBlock(name, gain, 0, sections, "tf")
+
+
+def _rdob_blocks(name: str, block: dict) -> list[RdobBlock]:
+    """The RDOB Q of a filters.json ``structure``, for each advance of ``q`` it allows.
+
+    With a numerator ``h`` of its own, ``structure["advance"]`` is the larger of the two
+    advances; unless ``q_advance`` is given, every ``advance_q <= advance`` is a
+    candidate, and the one that reproduces the block's tf is kept (:func:`firmware_blocks`).
+    """
+    st = block["structure"]
+    q_num = np.asarray(st.get("q_delayed_num", [1.0]), float)
+    q_den = np.asarray(st.get("q_delayed_den", [1.0]), float)
+    advance = int(st["advance"]) if "q_delayed_num" in st or "h_delayed_num" in st else 0
+    h_taps = h_den = None
+    adv_h = None
+    if "h_delayed_num" in st:
+        d_h = np.asarray(st["h_delayed_den"], float)
+        h_taps = np.asarray(st["h_delayed_num"], float) / d_h[0]
+        h_den = _all_pole(name + "_h_den", d_h / d_h[0])
+        adv_h = int(st.get("h_advance", st.get("advance_h", advance)))
+    given = st.get("q_advance", st.get("advance_q"))
+    if "q_delayed_num" not in st:
+        adv_qs = [0]
+    elif given is not None:
+        adv_qs = [int(given)]
+    else:
+        adv_qs = [advance] + (list(range(advance)) if h_taps is not None else [])
+    q_den_block = _all_pole(name + "_q_den", q_den / q_den[0])
+    return [
+        RdobBlock(
+            name,
+            float(st["alpha"]),
+            int(st["period_samples"]),
+            int(st["rel_degree"]),
+            adv_q,
+            adv_q if adv_h is None else adv_h,
+            q_num / q_den[0],
+            q_den_block,
+            h_taps,
+            h_den,
+        )
+        for adv_q in adv_qs
+    ]
+
+
+def response_errors(
+    blk: SosBlock | RdobBlock, block: dict, f_hz: np.ndarray, fmt: Literal["q15", "q31"]
+) -> dict:
+    """How far the ``fmt`` coefficients take a block from its filters.json response on
+    ``f_hz`` [Hz]: ``max |H_q/H - 1|`` and where, and ``max |H_q - H| / max |H|``."""
+    h, hq = doc_response(block, f_hz), blk.response(f_hz, float(block["sample_time_s"]), fmt)
+    rel = np.abs(hq / h - 1)
+    i = int(np.argmax(rel))
+    return {
+        "max_rel_response_error": float(rel[i]),
+        "at_hz": float(f_hz[i]),
+        "max_error_rel_peak": float(np.max(np.abs(hq - h)) / np.max(np.abs(h))),
+    }
+
+
+def unstable_sections(blk: SosBlock | RdobBlock, fmt: Literal["q15", "q31"]) -> list[dict]:
+    """Sections whose poles leave the unit circle in ``fmt`` (or reach it from inside):
+    ``[{"section": i, "pole_radius": r, "pole_radius_quantised": r_q}]``."""
+    pairs = zip(blk.pole_radii("float"), blk.pole_radii(fmt), strict=True)
+    return [
+        {"section": i, "pole_radius": float(r), "pole_radius_quantised": float(rq)}
+        for i, (r, rq) in enumerate(pairs)
+        if rq > 1 + 1e-12 or (rq >= 1 and r < 1)
+    ]
+
+
+def _check_block(name: str, fw: SosBlock | RdobBlock, block: dict, f_hz: np.ndarray) -> float:
+    """Relative error of the exported double-precision form against filters.json."""
+    dt = float(block["sample_time_s"])
+    ref = doc_response(block, f_hz)
+    err = float(np.max(np.abs(fw.response(f_hz, dt) - ref)) / max(np.max(np.abs(ref)), 1e-300))
+    if not err < _CONVERSION_TOLERANCE:
+        raise FirmwareError(
+            f"block {name}: its {'structure' if isinstance(fw, RdobBlock) else 'sections'} "
+            f"reproduce the filters.json realisation only to {err:.2e} (relative), expected "
+            f"< {_CONVERSION_TOLERANCE:g}; an RDOB with a numerator h other than q needs "
+            f"'h_delayed_num'/'h_delayed_den' in its structure"
+        )
+    return err
+
+
+def _exported_block(label: str, name: str, block: dict, grid: np.ndarray) -> SosBlock | RdobBlock:
+    if "structure" not in block:
+        fw = _sos_block(name, block)
+        _check_block(label, fw, block, grid)
+        return fw
+    first: FirmwareError | None = None
+    for fw in _rdob_blocks(name, block):
+        try:
+            _check_block(label, fw, block, grid)
+            return fw
+        except FirmwareError as exc:
+            first = first or exc
+    raise first
+
+
+def firmware_blocks(
+    filters_doc: dict, *, strict: bool = True
+) -> tuple[dict[str, dict[str, SosBlock | RdobBlock]], dict[str, dict[str, str]]]:
+    """Every block of every candidate as sections (RDOB Q filters by their structure),
+    each checked against its filters.json realisation on a frequency grid.
+
+    Returns
+    -------
+    blocks : dict
+        By candidate, then block name.
+    refused : dict
+        By candidate, then block name: why a block could not be exported (only with
+        ``strict=False``; such blocks are left out of ``blocks``).
+
+    Raises
+    ------
+    FirmwareError
+        With ``strict``, for an unknown realisation or a block the sections do not
+        reproduce.
+    """
+    dt = float(filters_doc["sample_time_s"])
+    grid = np.linspace(0.0, 0.5 / dt, 2049)[1:]
+    out: dict[str, dict[str, SosBlock | RdobBlock]] = {}
+    refused: dict[str, dict[str, str]] = {}
+    for cand, blocks in filters_doc["candidates"].items():
+        out[cand] = {}
+        for name, block in blocks.items():
+            try:
+                fw = _exported_block(f"{cand}.{name}", name, block, grid)
+            except (FirmwareError, KeyError, ValueError, np.linalg.LinAlgError) as exc:
+                if strict:
+                    raise FirmwareError(str(exc)) from exc
+                refused.setdefault(cand, {})[name] = str(exc)
+                continue
+            out[cand][name] = fw
+    return out, refused
+
+
+# --------------------------------------------------------------------------- MATLAB
+
+
+def matlab_name(name: str, taken: set[str] | None = None) -> str:
+    """A valid MATLAB identifier for ``name``: characters outside ``[A-Za-z0-9_]`` become
+    ``_``, a name not starting with a letter gets an ``x`` in front, it is cut to 63
+    characters (``namelengthmax``), and ``_2``, ``_3``... make it unique within ``taken``."""
+    out = re.sub(r"[^A-Za-z0-9_]", "_", name)
+    if not out or not out[0].isalpha():
+        out = "x" + out
+    out = out[:63]
+    if taken is not None:
+        base, i = out, 2
+        while out in taken:
+            suffix = f"_{i}"
+            out, i = base[: 63 - len(suffix)] + suffix, i + 1
+        taken.add(out)
+    return out
+
+
+def _mat_value(value, names: list):
+    if isinstance(value, dict):
+        taken: set[str] = set()
+        out = {}
+        for k, v in value.items():
+            key = matlab_name(k, taken)
+            if key != k:
+                names.append(["field", key, k])
+            out[key] = _mat_value(v, names)
+        return out
+    if isinstance(value, bool):
+        return np.bool_(value)
+    if isinstance(value, (int, float)):
+        return float(value)
+    if value is None:
+        return np.zeros((0, 0))
+    if isinstance(value, (list, tuple)):
+        if value and all(isinstance(v, str) for v in value):
+            return np.array(value, dtype=object)
+        try:
+            if not any(isinstance(v, dict) for v in value):
+                return np.array(value, float)
+        except (TypeError, ValueError):
+            pass  # ragged or mixed: a cell array
+        cell = np.empty(len(value), dtype=object)
+        cell[:] = [_mat_value(v, names) for v in value]
+        return cell
+    return value
+
+
+def mat_bytes(filters_doc: dict, *, problem: str | None = None) -> bytes:
+    """``filters.mat`` (MATLAB v5): filters.json as MATLAB structs.
+
+    Variables: ``candidates`` (a struct with one field per candidate, each a struct with
+    one field per block holding its realisation, coefficients, ``delay_samples`` and
+    ``sample_time_s`` under the filters.json keys), ``sample_time_s``,
+    ``sign_convention``, ``schema``, ``problem`` and ``name_map``, an ``n x 3`` cell
+    ``{kind, matlab_name, filters_json_name}`` of every name :func:`matlab_name` changed.
+    Coefficient lists become double matrices (``sos`` n x 6, ``A`` n x n...), so
+    ``candidates.dual_stage_rdob.vcm_notches.sos`` reads as in filters.json.
+    """
+    names: list[list[str]] = []
+    cands: dict = {}
+    taken: set[str] = set()
+    for cand, blocks in filters_doc["candidates"].items():
+        key = matlab_name(cand, taken)
+        if key != cand:
+            names.append(["candidate", key, cand])
+        taken_blocks: set[str] = set()
+        cands[key] = {}
+        for name, block in blocks.items():
+            bkey = matlab_name(name, taken_blocks)
+            if bkey != name:
+                names.append(["block", bkey, name])
+            value = _mat_value(block, names)
+            for k in ("A", "B", "C", "D"):
+                if k in value:
+                    value[k] = np.atleast_2d(value[k])
+            if "sos" in value:
+                value["sos"] = np.asarray(value["sos"], float).reshape(-1, 6)
+            cands[key][bkey] = value
+    name_map = np.empty((len(names), 3), dtype=object)
+    for i, row in enumerate(names):
+        name_map[i] = row
+    variables = {
+        "candidates": cands,
+        "sample_time_s": float(filters_doc["sample_time_s"]),
+        "sign_convention": filters_doc.get("sign_convention", ""),
+        "schema": float(filters_doc.get("schema", 1)),
+        "problem": problem or filters_doc.get("problem", ""),
+        "name_map": name_map,
+    }
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, variables, format="5", oned_as="row", do_compression=True)
+    data = bytearray(buf.getvalue())
+    # the v5 header's 116 text bytes carry a creation date; a fixed text keeps the file the same
+    text = f"MATLAB 5.0 MAT-file, dualservo.firmware, filters.json of {problem or 'a problem'}"
+    data[:116] = text.encode("ascii", "replace")[:116].ljust(116, b" ")
+    return bytes(data)
+
+
+# --------------------------------------------------------------------------- C header
+
+
+def _c_ident(*parts: str) -> str:
+    out = re.sub(r"[^A-Za-z0-9_]", "_", "_".join(("ds",) + parts))
+    return re.sub("_+", "_", out)
+
+
+def _c_double(x: float) -> str:
+    x = float(x)
+    if not np.isfinite(x):
+        raise FirmwareError(f"cannot write the non-finite coefficient {x} to C")
+    s = repr(x)
+    return s if any(c in s for c in ".en") else s + ".0"
+
+
+def _c_int(q: int, bits: int) -> str:
+    if q == -(2**bits):
+        return f"(-{2**bits - 1} - 1)"
+    return str(int(q))
+
+
+def _rows(rows, fmt_item) -> str:
+    return (
+        "{\n" + ",\n".join("    {" + ", ".join(fmt_item(v) for v in r) + "}" for r in rows) + "\n}"
+    )
+
+
+def _flat(values, fmt_item, per_line: int = 6) -> str:
+    items = [fmt_item(v) for v in values]
+    lines = [", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line)]
+    return "{\n    " + ",\n    ".join(lines) + "\n}"
+
+
+def _emit_sections(lines: list[str], ident: str, blk: SosBlock) -> None:
+    n = len(blk.sections)
+    macro = ident.upper()
+    lines.append(f"#define {macro}_SECTIONS {n}")
+    lines.append(f"#define {macro}_DELAY_SAMPLES {blk.delay_samples}")
+    lines.append(f"static const double {ident}_gain = {_c_double(blk.gain)};")
+    lines.append(f"static const double {ident}_sos[{n}][5] = {_rows(blk.sections, _c_double)};")
+    for fmt, bits in FIXED_POINT_BITS.items():
+        ctype = _C_TYPES[fmt]
+        g, rows = blk.fixed(fmt)
+        lines.append(f"static const {ctype} {ident}_gain_{fmt} = {_c_int(g.q.item(), bits)};")
+        lines.append(f"static const int8_t {ident}_gain_shift_{fmt} = {g.shift};")
+        lines.append(
+            f"static const {ctype} {ident}_sos_{fmt}[{n}][5] = "
+            f"{_rows([r.q for r in rows], lambda v, b=bits: _c_int(v, b))};"
+        )
+        lines.append(
+            f"static const int8_t {ident}_shift_{fmt}[{n}] = "
+            f"{_flat([r.shift for r in rows], str, 16)};"
+        )
+
+
+def _emit_taps(lines: list[str], ident: str, taps: np.ndarray) -> None:
+    n = len(taps)
+    lines.append(f"#define {ident.upper()}_TAPS {n}")
+    lines.append(f"static const double {ident}_taps[{n}] = {_flat(taps, _c_double, 4)};")
+    for fmt, bits in FIXED_POINT_BITS.items():
+        fx = fixed_point(taps, bits)
+        lines.append(
+            f"static const {_C_TYPES[fmt]} {ident}_taps_{fmt}[{n}] = "
+            f"{_flat(fx.q, lambda v, b=bits: _c_int(v, b), 8)};"
+        )
+        lines.append(f"static const int8_t {ident}_taps_shift_{fmt} = {fx.shift};")
+
+
+def _emit_scalar(lines: list[str], ident: str, value: float) -> None:
+    lines.append(f"static const double {ident} = {_c_double(value)};")
+    for fmt, bits in FIXED_POINT_BITS.items():
+        fx = fixed_point(value, bits)
+        lines.append(f"static const {_C_TYPES[fmt]} {ident}_{fmt} = {_c_int(fx.q.item(), bits)};")
+        lines.append(f"static const int8_t {ident}_shift_{fmt} = {fx.shift};")
+
+
+def _emit_rdob(lines: list[str], ident: str, blk: RdobBlock) -> None:
+    macro = ident.upper()
+    h_taps = blk.q_taps if blk.h_taps is None else blk.h_taps
+    h_note = "h = q (same taps and sections)" if blk.h_taps is None else "h: its own (*_h_*)"
+    lines += [
+        "/* Structure of eq. (36), not its expanded polynomial: with the DOB's input",
+        " * w = P_n^-1 y_hat - z^-m u (Fig. 9, y_hat = -e),",
+        " *   d_hat[k] = alpha^N (n_q/d_q){d_hat[k - DELAY_Q]}",
+        " *            + (1 - alpha^N) (n_h/d_h){w[k - DELAY_H]},",
+        " * i.e. Q = (1 - alpha^N) z^-DELAY_H (n_h/d_h) / (1 - alpha^N z^-DELAY_Q n_q/d_q).",
+        " * n_q: FIR taps (*_q_taps) over a delay line; d_q: all-pole sections (*_q_den_*);",
+        f" * {h_note}.",
+        " * DHAT_LINE / W_LINE: ring-buffer lengths (d_hat[k] .. d_hat[k - DELAY_Q - taps + 1]).",
+        " */",
+        f"#define {macro}_PERIOD {blk.period}",
+        f"#define {macro}_REL_DEGREE {blk.rel_degree}",
+        f"#define {macro}_ADVANCE_Q {blk.advance_q}",
+        f"#define {macro}_ADVANCE_H {blk.advance_h}",
+        f"#define {macro}_DELAY_Q {blk.delay_q}",
+        f"#define {macro}_DELAY_H {blk.delay_h}",
+        f"#define {macro}_DHAT_LINE {blk.delay_q + len(blk.q_taps)}",
+        f"#define {macro}_W_LINE {blk.delay_h + len(h_taps)}",
+        f"static const double {ident}_alpha = {_c_double(blk.alpha)};",
+    ]
+    _emit_scalar(lines, f"{ident}_alpha_n", blk.alpha_n)
+    _emit_scalar(lines, f"{ident}_one_minus_alpha_n", 1.0 - blk.alpha_n)
+    _emit_taps(lines, f"{ident}_q", blk.q_taps)
+    _emit_sections(lines, f"{ident}_q_den", blk.q_den)
+    if blk.h_taps is not None:
+        _emit_taps(lines, f"{ident}_h", blk.h_taps)
+        _emit_sections(lines, f"{ident}_h_den", blk.h_den)
+
+
+_HEADER_DOC = """\
+/*
+ * {guard_file}: every filter of problem "{problem}", generated by dualservo.firmware
+ * from filters.json. Do not edit; regenerate with `dualservo run`.
+ *
+ * Sample time: {dt} s (every filter runs once per PES sample).
+ * Signals (filters.json sign_convention):
+{sign}
+ *
+ * Each block X of candidate C is  ds_C_X_gain * z^-DS_C_X_DELAY_SAMPLES * prod_i H_i(z),
+ * applied in section order, with second-order sections (a0 = 1)
+ *     H_i(z) = (b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2),
+ *     y[n]   = b0 x[n] + b1 x[n-1] + b2 x[n-2] - a1 y[n-1] - a2 y[n-2]   (direct form I),
+ * stored as rows {{b0, b1, b2, a1, a2}} in ds_C_X_sos (double). Each numerator is scaled
+ * to max|b| = 1 and its scale moved into the gain. Sections are not scaled for internal
+ * headroom: a fixed-point implementation chooses its own signal scaling.
+ *
+ * Fixed point, Qf with f = 15 (int16_t, *_q15) or f = 31 (int32_t, *_q31): a coefficient c
+ * is stored as an integer q and a shift s,  c ~= q * 2^(s - f).  s is the smallest integer
+ * with |q| <= 2^f - 1 (one s per section in *_shift_qf[i], one per tap array, one per
+ * scalar); q = c * 2^(f - s) rounded to nearest, ties away from zero, saturated to
+ * [-2^f, 2^f - 1]. Stable sections have |a1| < 2, so s = 1 (Q14 / Q30 storage) is usual.
+ * A section in fixed point, x and y in one Q format, accumulator at least 64 bits:
+ *     acc  = b0q x[n] + b1q x[n-1] + b2q x[n-2] - a1q y[n-1] - a2q y[n-2]
+ *     y[n] = sat((acc + 2^(f - s - 1)) >> (f - s))      (round to nearest, saturate)
+ * The gain: g ~= gain_qf * 2^(gain_shift_qf - f), applied as (gain_qf * v) * 2^(gain_shift_qf - f).
+ * The reference steps below assume an arithmetic right shift of negative values (as gcc,
+ * clang and the usual DSP compilers do); the Q31 one drops 2 of each 62-bit product's
+ * bits before summing (guard bits against int64 overflow), which can change y by 1 LSB.
+ *
+ * The RDOB Q filters (blocks *_rdob_q) are given by their structure, not as sections;
+ * see their comment. The effect of Q15 / Q31 coefficients on each filter, on |S| and on
+ * the margins is in result.json under "quantisation".
+ */
+"""
+
+_STEPS = """\
+/* Reference section steps (direct form I); state s[4] = {x[n-1], x[n-2], y[n-1], y[n-2]}. */
+static inline double ds_sos_step_f64(const double c[5], double s[4], double x)
+{
+    double y = c[0] * x + c[1] * s[0] + c[2] * s[1] - c[3] * s[2] - c[4] * s[3];
+    s[1] = s[0];
+    s[0] = x;
+    s[3] = s[2];
+    s[2] = y;
+    return y;
+}
+
+static inline int16_t ds_sos_step_q15(const int16_t c[5], int8_t shift, int16_t s[4], int16_t x)
+{
+    int sh = 15 - shift;
+    int64_t acc = (int64_t)c[0] * x + (int64_t)c[1] * s[0] + (int64_t)c[2] * s[1]
+                - (int64_t)c[3] * s[2] - (int64_t)c[4] * s[3];
+    int64_t y = (acc + ((int64_t)1 << (sh - 1))) >> sh;
+    int16_t out = (int16_t)(y > INT16_MAX ? INT16_MAX : (y < INT16_MIN ? INT16_MIN : y));
+    s[1] = s[0];
+    s[0] = x;
+    s[3] = s[2];
+    s[2] = out;
+    return out;
+}
+
+static inline int32_t ds_sos_step_q31(const int32_t c[5], int8_t shift, int32_t s[4], int32_t x)
+{
+    int sh = 31 - shift - 2;
+    int64_t acc = (((int64_t)c[0] * x) >> 2) + (((int64_t)c[1] * s[0]) >> 2)
+                + (((int64_t)c[2] * s[1]) >> 2) - (((int64_t)c[3] * s[2]) >> 2)
+                - (((int64_t)c[4] * s[3]) >> 2);
+    int64_t y = (acc + ((int64_t)1 << (sh - 1))) >> sh;
+    int32_t out = (int32_t)(y > INT32_MAX ? INT32_MAX : (y < INT32_MIN ? INT32_MIN : y));
+    s[1] = s[0];
+    s[0] = x;
+    s[3] = s[2];
+    s[2] = out;
+    return out;
+}
+"""
+
+
+def c_header(filters_doc: dict, *, problem: str | None = None) -> str:
+    """``filters.h``: a C99 header with every block of filters.json (format in its comment
+    and in the module docstring). Deterministic: the same document gives the same text.
+
+    A block :func:`firmware_blocks` refuses is left out with a comment saying why.
+
+    Raises
+    ------
+    FirmwareError
+        For two blocks whose C names coincide.
+    """
+    problem = problem or filters_doc.get("problem", "") or "problem"
+    blocks, refused = firmware_blocks(filters_doc, strict=False)
+    guard = _c_ident("filters", problem).upper() + "_H"
+    sign = "\n".join(
+        " *   " + line for line in textwrap.wrap(filters_doc.get("sign_convention", ""), 84)
+    )
+    lines = [
+        _HEADER_DOC.format(
+            guard_file="filters.h",
+            problem=problem,
+            dt=_c_double(filters_doc["sample_time_s"]),
+            sign=sign,
+        ),
+        f"#ifndef {guard}",
+        f"#define {guard}",
+        "",
+        "#include <stdint.h>",
+        "",
+        f"#define DS_SAMPLE_TIME_S {_c_double(filters_doc['sample_time_s'])}",
+        "",
+        _STEPS,
+    ]
+    seen: dict[str, str] = {}
+    for cand, cblocks in blocks.items():
+        lines.append(f"/* ======== candidate {cand} ======== */")
+        for name, blk in cblocks.items():
+            ident = _c_ident(cand, name)
+            if ident.upper() in seen:
+                raise FirmwareError(
+                    f"{cand}.{name} and {seen[ident.upper()]} both map to the C name {ident}"
+                )
+            seen[ident.upper()] = f"{cand}.{name}"
+            src = filters_doc["candidates"][cand][name]
+            what = ", ".join(f"{k} {src[k]}" for k in ("equation", "input", "note") if k in src)
+            lines.append("")
+            lines.append(
+                f'/* {cand} / {name}: filters.json realisation "{src["realisation"]}"'
+                + (f"; {what}" if what else "")
+                + " */"
+            )
+            f = _block_grid(float(filters_doc["sample_time_s"]), {name: blk})
+            for fmt in FIXED_POINT_BITS:
+                e = response_errors(blk, src, f, fmt)
+                lines.append(
+                    f"/*   {fmt}: max|H_q/H - 1| = {e['max_rel_response_error']:.3g} "
+                    f"at {e['at_hz']:.6g} Hz, max|H_q - H|/max|H| = "
+                    f"{e['max_error_rel_peak']:.3g} */"
+                )
+            if isinstance(blk, RdobBlock):
+                _emit_rdob(lines, ident, blk)
+            else:
+                _emit_sections(lines, ident, blk)
+        for name, reason in refused.get(cand, {}).items():
+            lines += ["", f"/* {cand} / {name}: NOT EXPORTED. {reason} */"]
+        lines.append("")
+    lines += [f"#endif /* {guard} */", ""]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- quantisation effects
+
+
+def _block_grid(dt: float, fw: dict[str, SosBlock | RdobBlock]) -> np.ndarray:
+    """Frequencies resolving every section's poles and zeros, float and quantised."""
+    roots = []
+    for blk in fw.values():
+        for sos_blk in (
+            [blk] if isinstance(blk, SosBlock) else [b for b in (blk.q_den, blk.h_den) if b]
+        ):
+            for fmt in ("float", *FIXED_POINT_BITS):
+                for b0, b1, b2, a1, a2 in sos_blk.coefficients(fmt)[1]:
+                    roots += [
+                        np.roots([b0, b1, b2]) if (b0 or b1) else np.array([]),
+                        np.roots([1.0, a1, a2]),
+                    ]
+    return margin_grid(
+        dt, poles=np.concatenate(roots) if roots else None, n_log=2000, n_lin=2000, per_pole=32
+    )
+
+
+@dataclass(frozen=True)
+class _Quantised:
+    """A candidate's blocks with the coefficients of ``fmt`` for those in ``names``."""
+
+    design: DualStageDesign
+    fw: dict[str, SosBlock | RdobBlock]
+    docs: dict[str, dict]
+    fmt: Format
+    names: frozenset[str]
+
+    def ratio(self, name: str, f: np.ndarray) -> np.ndarray:
+        if name not in self.names or name not in self.fw:
+            return np.ones(f.shape, complex)
+        return self.fw[name].response(f, self.design.dt, self.fmt) / doc_response(
+            self.docs[name], f
+        )
+
+    def change(self, name: str, f: np.ndarray) -> np.ndarray:
+        if name not in self.names or name not in self.fw:
+            return np.zeros(f.shape, complex)
+        return self.fw[name].response(f, self.design.dt, self.fmt) - doc_response(
+            self.docs[name], f
+        )
+
+    def controllers(
+        self,
+        f: np.ndarray,
+        parts: tuple[str, ...] = ("cv", "cm"),
+        *,
+        nominal: dict[str, np.ndarray] | None = None,
+    ) -> dict[str, np.ndarray]:
+        """``cv``, ``cm``, ``pm_hat`` on ``f`` [Hz] with the quantised blocks.
+
+        The closed forms of :meth:`DualStageDesign.responses` (``nominal``, or its parts
+        recomputed for ``parts`` only), each bare controller times
+        the ratios ``H_q/H`` of its blocks; an RDOB's ``Q`` (which the ``q0`` roll-off
+        takes to ~1e-15, where a ratio means nothing) changes by ``H_q - H`` and its
+        ``P_n^-1`` by its ratio, and both enter eq. (29) / (34) through
+        :func:`design.rdob.equivalent_controller_response`. ``nominal``: the design's
+        ``responses(f)`` if already computed.
+        """
+        d, dt = self.design, self.design.dt
+        out = {}
+        for key, prefix, dob in (("cv", "vcm", d.vcm_dob), ("cm", "pzt", d.pzt_dob)):
+            if key not in parts or (key == "cm" and not d.dual_stage):
+                continue
+            c0 = (
+                nominal[key + "0"]
+                if nominal is not None
+                else _freqresp(d.bare_controller(prefix), f)
+            )
+            for name in self.names:
+                if name.startswith(prefix + "_") and "_rdob_" not in name:
+                    c0 = c0 * self.ratio(name, f)
+            if dob is None:
+                out[key] = c0
+                continue
+            q0, pn0 = (
+                (nominal[f"{prefix}_q"], nominal[f"{prefix}_pn_inv"])
+                if nominal is not None
+                else _rdob_parts(dob, f, dt)
+            )
+            q = q0 + self.change(f"{prefix}_rdob_q", f)
+            pn_inv = pn0 * self.ratio(f"{prefix}_rdob_nominal_inverse", f)
+            out[key] = equivalent_controller_response(c0, q, pn_inv, _delay(f, dt, dob.rel_degree))
+        if d.dual_stage and "cm" in parts:
+            pm_hat = nominal["pm_hat"] if nominal is not None else _freqresp(d.pm_hat, f)
+            out["pm_hat"] = pm_hat * self.ratio("pm_hat", f)
+        return out
+
+    def loops(
+        self, pv_sys, pm_sys, grid: np.ndarray, on_grid: dict[str, np.ndarray]
+    ) -> tuple[Callable, Callable | None]:
+        """``f -> C_v P_v`` and ``f -> C_m P_m`` as :meth:`DualStageDesign.loop_functions`
+        forms them, with the quantised controllers. ``on_grid`` holds the nominal
+        responses and plants (``pv``, ``pm``) on ``grid``, the margin search's grid, so
+        that only its refinements are computed afresh."""
+
+        def loop(key: str, plant_key: str, plant_sys) -> Callable:
+            def fn(f: np.ndarray) -> np.ndarray:
+                if f.shape == grid.shape and np.array_equal(f, grid):
+                    return self.controllers(f, (key,), nominal=on_grid)[key] * on_grid[plant_key]
+                return self.controllers(f, (key,))[key] * _freqresp(plant_sys, f)
+
+            return fn
+
+        return loop("cv", "pv", pv_sys), (None if pm_sys is None else loop("cm", "pm", pm_sys))
+
+
+def _rdob_parts(dob, f: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``Q`` and ``P_n^-1`` of an RDOB on ``f`` [Hz] (the factors of eq. (29))."""
+    return dob.q_filter.response(f, dt), _freqresp(dob.inverse, f)
+
+
+def _nominal(d: DualStageDesign, f: np.ndarray) -> dict[str, np.ndarray]:
+    """:meth:`DualStageDesign.responses` plus each RDOB's ``Q`` and ``P_n^-1``."""
+    out = dict(d.responses(f))
+    for prefix, dob in (("vcm", d.vcm_dob), ("pzt", d.pzt_dob)):
+        if dob is not None:
+            out[f"{prefix}_q"], out[f"{prefix}_pn_inv"] = _rdob_parts(dob, f, d.dt)
+    return out
+
+
+def _subset(arrays: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[idx] for k, v in arrays.items()}
+
+
+def _freqresp(sys, f: np.ndarray) -> np.ndarray:
+    """:func:`design.lti.freqresp`, or batched solves for the few points of a refinement."""
+    if np.size(f) > 8 or not sys.nstates:
+        return freqresp(sys, f)
+    return _ss_response(sys.A, sys.B, sys.C, sys.D, f, sys.dt)
+
+
+def _sensitivity(
+    c: dict[str, np.ndarray], pv: np.ndarray, pm: np.ndarray | None, f: np.ndarray
+) -> np.ndarray:
+    """Eq. (8) (dual stage) or ``1/(1 + C_v P_v)``."""
+    if "cm" in c and pm is not None:
+        return decoupled_sensitivity(f, c["cv"], pv, c["cm"], pm, c["pm_hat"]).exact
+    return 1.0 / (1.0 + c["cv"] * pv)
+
+
+def _db(x: np.ndarray) -> np.ndarray:
+    return 20 * np.log10(np.abs(x))
+
+
+def _margin_change(q: dict, nominal: dict) -> dict:
+    return {k: q[k] - nominal[k] for k in ("gain_margin_db", "phase_margin_deg")}
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """One candidate's frequency grid ``f`` [Hz] with what is evaluated on it once:
+    the design's responses, the nominal plants and every plant of the set."""
+
+    f: np.ndarray
+    nominal: dict[str, np.ndarray]
+    pv: np.ndarray
+    pm: np.ndarray | None
+    cases: list[tuple[np.ndarray, np.ndarray | None]]
+
+    def sensitivity_db(self, c: dict[str, np.ndarray]) -> np.ndarray:
+        """``20 log10 |S|`` on the nominal plant."""
+        return _db(_sensitivity(c, self.pv, self.pm, self.f))
+
+    def worst_peak_db(self, c: dict[str, np.ndarray]) -> float:
+        """``max 20 log10 |S|`` over the plant set (CONTRACT ``peak_sensitivity_db``)."""
+        return max(float(np.max(_db(_sensitivity(c, pv, pm, self.f)))) for pv, pm in self.cases)
+
+
+def quantisation_effects(built: Built, filters_doc: dict, *, with_margins: bool = True) -> dict:
+    """What Q15 and Q31 coefficients do to each candidate (result.json ``quantisation``).
+
+    For each candidate and format:
+
+    - per block: ``max |H_q/H - 1|`` up to Nyquist and where, ``max |H_q - H| / max |H|``
+      (the meaningful figure where ``H`` is nearly zero, as in the RDOB's stop band), the
+      largest section pole modulus before and after, and the ``|S|`` change with only that
+      block quantised;
+    - the sensitivity with every block quantised (each controller response times its
+      blocks' ``H_q/H``, eq. (8) for dual stage, RDOBs by eq. (29)/(34)): its largest
+      change ``max |20 log10 |S_q| - 20 log10 |S||`` [dB] on the nominal plant, its peak
+      [dB] on the nominal plant and over the plant set, and the ``peak_sensitivity_db``
+      constraint if the problem has one;
+    - the margins of ``C_v P_v`` and ``C_m P_m`` on the nominal full-order plant, before
+      and after (``with_margins``);
+    - the sections whose poles leave the unit circle once quantised.
+
+    Only coefficient quantisation: signal round-off and overflow are not modelled.
+    """
+    from validation.reproduction import sensitivity_grid
+
+    dt = built.dt
+    fw_all, refused = firmware_blocks(filters_doc, strict=False)
+    pv_sys = discretize(built.vcm_plant, dt)
+    pm_sys = discretize(built.pzt_plant, dt) if built.pzt_plant is not None else None
+    limits = {c.name: c.limit for c in built.problem.constraints}
+    base = sensitivity_grid(dt, built.problem.timing.sectors)
+    out = {
+        "method": "coefficient quantisation only (no signal round-off), formats as in filters.h; "
+        "S by eq. (8) with each controller's response times its blocks' H_q/H "
+        "(an RDOB Q plus H_q - H)",
+        "formats": {f: {"word_bits": b + 1, "frac_bits": b} for f, b in FIXED_POINT_BITS.items()},
+        "peak_sensitivity_limit_db": limits.get("peak_sensitivity_db"),
+        "candidates": {},
+    }
+    if refused:
+        out["refused_blocks"] = refused  # not exported, so left unquantised below
+    designs = {c: built.candidates[c] for c in fw_all if c in built.candidates}
+    # one grid for every candidate, so that the plant set is evaluated once
+    parts = [base] + [
+        np.concatenate(
+            [d.margin_grid_hz(pv_sys, pm_sys if d.dual_stage else None), _block_grid(dt, fw_all[c])]
+        )
+        for c, d in designs.items()
+    ]
+    f = np.unique(np.concatenate(parts))
+    pv, pm = freqresp(pv_sys, f), None if pm_sys is None else freqresp(pm_sys, f)
+    cases = []
+    for c in built.cases:
+        a = discretize(c.vcm, dt)
+        b = None if c.pzt is None else discretize(c.pzt, dt)
+        cases.append(
+            (
+                _ss_response(a.A, a.B, a.C, a.D, f, dt),
+                None if b is None else _ss_response(b.A, b.B, b.C, b.D, f, dt),
+            )
+        )
+    for cand, d in designs.items():
+        dual = d.dual_stage
+        grid = _Grid(
+            f,
+            _nominal(d, f),
+            pv,
+            pm if dual else None,
+            [(a, b if dual else None) for a, b in cases],
+        )
+        out["candidates"][cand] = _candidate_effects(
+            d,
+            fw_all[cand],
+            filters_doc["candidates"][cand],
+            grid,
+            d.margin_grid_hz(pv_sys, pm_sys if dual else None),
+            pv_sys,
+            pm_sys if dual else None,
+            limits.get("peak_sensitivity_db"),
+            with_margins,
+        )
+    return out
+
+
+def _candidate_effects(
+    d: DualStageDesign,
+    fw: dict[str, SosBlock | RdobBlock],
+    docs: dict[str, dict],
+    grid: _Grid,
+    mar_grid: np.ndarray,
+    pv_sys,
+    pm_sys,
+    peak_limit: float | None,
+    with_margins: bool,
+) -> dict:
+    dt, f = d.dt, grid.f
+    s_db = grid.sensitivity_db(grid.nominal)
+    worst = grid.worst_peak_db(grid.nominal)
+    res: dict = {
+        "float": {
+            "peak_sensitivity_db": float(np.max(s_db)),
+            "peak_sensitivity_db_all_plants": worst,
+        }
+    }
+    # the margin search's own grid (margins() drops points below f_min_hz = 1 Hz), taken from f
+    g = mar_grid[mar_grid >= 1.0]
+    on_grid = {**grid.nominal, "pv": grid.pv, **({"pm": grid.pm} if grid.pm is not None else {})}
+    on_grid = _subset(on_grid, np.searchsorted(f, g))
+
+    def loop_margins(q: _Quantised) -> dict:
+        lv, lm = q.loops(pv_sys, pm_sys, g, on_grid)
+        out = {"vcm": margins(lv, dt=dt, grid_hz=g).as_dict()}
+        if lm is not None:
+            out["pzt"] = margins(lm, dt=dt, grid_hz=g).as_dict()
+        return out
+
+    if with_margins:
+        # the closed forms of DualStageDesign.margins, so that the changes compare like with like
+        res["float"]["margins"] = loop_margins(_Quantised(d, fw, docs, "float", frozenset()))
+    for fmt in FIXED_POINT_BITS:
+        blocks, unstable = {}, []
+        for name, blk in fw.items():
+            r0, rq = blk.pole_radii("float"), blk.pole_radii(fmt)
+            alone = _Quantised(d, fw, docs, fmt, frozenset([name])).controllers(
+                f, nominal=grid.nominal
+            )
+            entry = {
+                **response_errors(blk, docs[name], f, fmt),
+                "sensitivity_change_db": float(np.max(np.abs(grid.sensitivity_db(alone) - s_db))),
+                "max_pole_radius": float(np.max(r0)),
+                "max_pole_radius_quantised": float(np.max(rq)),
+            }
+            if isinstance(blk, RdobBlock):
+                entry["comb_loop_gain"] = blk.comb_loop_gain(f, dt, fmt)
+                entry["comb_stable"] = bool(entry["comb_loop_gain"] < 1 and np.max(rq) < 1)
+            blocks[name] = entry
+            unstable += [{"block": name, **u} for u in unstable_sections(blk, fmt)]
+        every = _Quantised(d, fw, docs, fmt, frozenset(fw))
+        cq = every.controllers(f, nominal=grid.nominal)
+        sq_db = grid.sensitivity_db(cq)
+        worst_q = grid.worst_peak_db(cq)
+        change = np.abs(sq_db - s_db)
+        i = int(np.argmax(change))
+        entry = {
+            "sensitivity_max_change_db": float(change[i]),
+            "sensitivity_max_change_at_hz": float(f[i]),
+            "peak_sensitivity_db": float(np.max(sq_db)),
+            "peak_sensitivity_db_all_plants": worst_q,
+            "unstable_sections": unstable,
+        }
+        if peak_limit is not None:
+            entry["peak_sensitivity_constraint"] = {
+                "value": worst_q,
+                "limit": peak_limit,
+                "satisfied": bool(worst_q <= peak_limit),
+                "satisfied_unquantised": bool(worst <= peak_limit),
+            }
+        if with_margins:
+            mq = loop_margins(every)
+            entry["margins"] = mq
+            entry["margin_changes"] = {
+                k: _margin_change(mq[k], res["float"]["margins"][k]) for k in mq
+            }
+        entry["blocks"] = blocks
+        res[fmt] = entry
+    return res

@@ -1,0 +1,94 @@
+"""Report sections of a redesign problem: |S| with the constraint envelopes, the
+numerators and Q filters, the solver record, the Bode-integral accounting and the gap
+to the H2 limit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from design.redesign import LoopResponses
+from validation import plots
+from validation.report import Page
+
+__all__ = ["redesign_sections"]
+
+
+def redesign_sections(built, prep, designs: dict, baseline: str, steps, refinements, bode: dict, h2, record: dict):
+    dt, N = built.dt, built.problem.timing.sectors
+    r = built.problem.redesign
+
+    def sensitivity(page: Page) -> None:
+        page.heading("Sensitivity of the baseline and the candidates, nominal plant")
+        f = prep.f
+        curves = {}
+        for name, d in designs.items():
+            curves[name] = LoopResponses(d, prep.pv, prep.pm if d.dual_stage else None, f).sensitivity()
+        env = {}
+        f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
+        b = designs[baseline]
+        sb = LoopResponses(b, prep.pv, prep.pm if b.dual_stage else None, f_mid).sensitivity()
+        if prep.limits["waterbed_db"] is not None:
+            env["waterbed envelope (baseline + limit, midway between harmonics)"] = (
+                f_mid, 20 * np.log10(np.abs(sb)) + prep.limits["waterbed_db"])
+        if prep.limits["peak_sensitivity_db"] is not None:
+            env["peak-sensitivity limit"] = (f[[0, -1]], np.full(2, prep.limits["peak_sensitivity_db"]))
+        page.figure(plots.magnitude(f, curves, "|S|, exact (30), nominal plant", envelopes=env),
+                    "Sensitivity magnitude [dB] of each candidate on the design grid with the waterbed envelope "
+                    "(dashed, points midway between RRO harmonics) and the peak limit.")
+
+    def filters(page: Page) -> None:
+        page.heading("Q-filter numerators and Q filters")
+        f = prep.f
+        for loop in r.loops:
+            hs, qs = {}, {}
+            for name, d in designs.items():
+                dob = d.vcm_dob if loop == "vcm" else d.pzt_dob
+                if dob is None:
+                    continue
+                hs[name] = np.abs(dob.q_filter.h_response(f, dt))
+                qs[name] = dob.q_filter.response(f, dt)
+            page.figure(plots.magnitude(f, hs, f"{loop.upper()} loop: numerator h(w)"),
+                        f"|h| of the {loop} loop's Q filter, eq. (36) with h in place of q in its numerator; "
+                        "the baseline's h is the report's q.")
+            page.figure(plots.magnitude(f, qs, f"{loop.upper()} loop: |Q|"), f"|Q| of the {loop} loop's RDOB.")
+
+    def solver(page: Page) -> None:
+        page.heading("Convex solves and refinement")
+        rows = [[s["loop"], s["sweep"], s["solver"], s["status"], s["passes"], s["iterations"], s["solve_time_s"],
+                 s["taps"], s["start_pes_3sigma_pct"], s["predicted_pes_3sigma_pct_under_31"],
+                 s["predicted_pes_3sigma_pct"]] for s in record["convex"]]
+        page.table(["loop", "sweep", "solver", "status", "passes", "iterations (last)", "solve time [s] (last)",
+                    "FIR taps", "start PES3σ [%TP]", "convex under (31) [%TP]", "convex, exact (30) [%TP]"], rows)
+        page.text("Predicted PES3σ from the frequency responses and the benchmark spectra (NRRO) plus the RRO power "
+                  "at every harmonic, on the nominal plant. The exact figures use the sensitivity (30); the "
+                  "sequential-convex passes keep every exact constraint satisfied.")
+        if record["refined"]:
+            rows = [[x["loop"], x["order"], x["ipopt_status"], x["accepted"], x["start_feasible"], x["iterations"],
+                     x["solve_time_s"], 300 * np.sqrt(x["start_objective"]), 300 * np.sqrt(x["objective"]),
+                     300 * np.sqrt(x["convex_objective"])] for x in record["refined"]]
+            page.table(["loop", "order of G", "IPOPT status", "IPOPT point kept", "start feasible", "iterations",
+                        "time [s]", "start (fit) [%TP]", "refined [%TP]", "convex FIR [%TP]"], rows)
+            page.text("The refinement starts from a least-squares fit of |G|^2 to the convex numerator under the "
+                      "mismatch cap; IPOPT's point is kept only when feasible and no worse than that start.")
+
+    def accounting(page: Page) -> None:
+        page.heading("Waterbed accounting (Bode sensitivity integral)")
+        bands = list(next(iter(bode.values()))["moved_vs_baseline"])
+        rows = [[n, b["integral"]] + [b["moved_vs_baseline"][k] for k in bands] for n, b in bode.items()]
+        page.table(["candidate", "(1/π)∫ ln|S| dω"] + [f"moved vs baseline, {k}" for k in bands], rows)
+        page.text("For a stable loop whose open loop has no poles outside the unit circle the integral is 0: what "
+                  "the RDOBs take out at the harmonics comes back between them. The band columns show where the area "
+                  "moved relative to the baseline (negative: less sensitivity there).")
+
+    def bound(page: Page) -> None:
+        page.heading("Gap to the H2 limit")
+        page.text(f"The least NRPE3σ any LTI controller reaches on the nominal {record['h2_limit']['plant']} plant "
+                  f"under the benchmark's NRRO models (LQG with vanishing control weight, exact Lyapunov variance): "
+                  f"{h2.three_sigma_pct:.3f} %TP.")
+        rows = [[t["candidate"], t["worst_pes_3sigma_ratio"], "yes" if t["met_pes"] else "no", t["rpe_pp_ratio"],
+                 "yes" if t["met_rpe"] else "no"] for t in record["targets"]]
+        if rows:
+            page.heading("Against the baseline (targets: worst-case PES3σ ≤ 0.9 ×, RPEpp ≤ 1 ×)")
+            page.table(["candidate", "worst PES3σ / baseline", "≤ 0.9", "RPEpp / baseline", "≤ 1"], rows)
+
+    return [sensitivity, filters, solver, accounting, bound]

@@ -1,0 +1,174 @@
+"""The convex redesign (design.convex via dualservo.redesign), its CasADi refinement
+(design.refine) and the H2 limit (validation.bounds), on small instances."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from design.convex import cosine_basis, evaluate, solve_rdob_q
+from design.plants import discretize
+from dualservo.build import build
+from dualservo.problem import ProblemError, _read_toml, parse_problem
+from dualservo.redesign import convex_redesign, loop_problem, nrro_weight, prepare, rro_harmonic_power
+from validation.disturbances import DisturbanceModel, generate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _small(loops=("vcm",), **redesign) -> object:
+    """redesign_vcm_q on the nominal plant with a coarse grid (fast)."""
+    path = ROOT / "problems" / "redesign_vcm_q.toml"
+    data = _read_toml(path, (path.resolve(),))
+    data["plant_set"] = {"variations": "nominal", "loop_gains": [1.0]}
+    data["redesign"].update({"loops": list(loops), "grid_log_points": 300, "grid_points_per_harmonic": 3,
+                             "vcm_half_taps": 12, "pzt_half_taps": 20, **redesign})
+    data["validation"]["revolutions"] = 10
+    return build(parse_problem(data, str(path)), str(path))
+
+
+@pytest.fixture(scope="module")
+def small():
+    b = _small()
+    return b, prepare(b)
+
+
+@pytest.fixture(scope="module")
+def small_problem(small):
+    b, prep = small
+    return loop_problem(b, prep, b.candidates[b.baseline_name], "vcm")
+
+
+def test_rro_power_matches_the_generated_sequence():
+    # Expected power per harmonic vs the mean revolution of the generated RRO.
+    model = DisturbanceModel(sources=("rro",), seed=3)
+    k, p = rro_harmonic_power(model, 220)
+    x = generate(model, 3.7879e-5, 220 * 50).rro_track
+    # Time-domain variance of the RRO over whole revolutions minus its mean (DC has no weight in S).
+    rev = x.reshape(50, 220)
+    var = np.mean((rev - rev.mean()) ** 2)
+    nyq = np.abs(np.fft.fft(rev[0])[110] / 220) ** 2
+    assert var == pytest.approx(p.sum() + nyq, rel=0.02)
+
+
+def test_nrro_weight_integrates_white_noise_exactly():
+    # sum of weights with Phi = sigma^2 and |S| = 1 is the noise variance itself.
+    dt = 3.7879e-5
+    f = np.linspace(0, 0.5 / dt, 4001)
+    model = DisturbanceModel(sources=("sensor_noise",))
+    w = nrro_weight(f, np.zeros(f.size), model, dt)
+    assert w.sum() == pytest.approx(0.015**2, rel=1e-9)
+
+
+def test_convex_constraints_hold_at_the_returned_point(small):
+    b, prep = small
+    design, steps = convex_redesign(b, prep, b.candidates[b.baseline_name], "c")
+    (step,) = steps
+    ex = step.exact
+    lim = prep.limits
+    assert ex["waterbed_amplification_db"] <= lim["waterbed_db"] + 1e-6
+    assert ex["peak_sensitivity_db"] <= lim["peak_sensitivity_db"] + 1e-6
+    assert ex["max_h_over_bound"] <= 1 + 1e-6
+    assert ex["pzt_stroke_peak_track"] <= lim["stroke_peak_track"] + 1e-9
+    # The exact objective is no worse than where it started (the report's q0).
+    assert ex["pes_variance"] <= step.baseline["pes_variance"] * (1 + 1e-9)
+    # The numerator really is in the new design, and h stays in [0, 1] on the grid.
+    h = np.real(design.vcm_dob.q_filter.h_response(step.problem.f_hz, b.dt))
+    assert np.all(h >= -1e-7) and np.all(h <= 1 + 1e-7)
+    assert np.allclose(h, cosine_basis(step.problem.f_hz, b.dt, step.problem.n_taps) @ step.result.coefficients)
+
+
+def test_duals_are_shadow_prices(small_problem):
+    # Make the scalar PZT 3-sigma cone active; its dual must equal -dp*/dlimit.
+    pb = small_problem
+    free = solve_rdob_q(pb, mismatch=True)
+    s3 = 0.995 * free.achieved["pzt_stroke_3sigma_track"]
+    r0 = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3)
+    assert r0.achieved["pzt_stroke_3sigma_track"] == pytest.approx(s3, rel=1e-5)  # active
+    lam = float(r0.duals["pzt_stroke_3sigma"][0])
+    assert lam > 0
+    d = 1e-4 * s3
+    r1 = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3 + d)
+    slope = (r0.objective - r1.objective) / d
+    assert lam == pytest.approx(slope, rel=0.02)
+    # Complementary slackness on the box 0 <= h <= 1 and the mismatch bound.
+    h = cosine_basis(pb.f_hz, pb.dt, pb.n_taps) @ r0.coefficients
+    dual_box = r0.duals["h_range"]
+    slack = np.concatenate([h, 1 - h])
+    assert np.all(dual_box >= -1e-8)
+    assert abs(float(dual_box @ slack)) <= 1e-6 * max(1.0, r0.objective)
+
+
+def test_second_solver_reaches_the_same_optimum(small_problem):
+    pb = small_problem
+    a = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, solver="CLARABEL")
+    b = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, solver="SCS")
+    assert b.objective == pytest.approx(a.objective, rel=2e-3)
+    ea, eb = evaluate(pb, a.coefficients), evaluate(pb, b.coefficients)
+    assert eb["pes_variance"] == pytest.approx(ea["pes_variance"], rel=2e-3)
+
+
+def test_infeasible_limits_name_the_constraint(small):
+    b, prep = small
+    from dataclasses import replace
+
+    bad = replace(prep, limits={**prep.limits, "peak_sensitivity_db": -20.0})
+    with pytest.raises(ProblemError) as exc:
+        convex_redesign(b, bad, b.candidates[b.baseline_name], "c")
+    assert "peak_sensitivity_db" in str(exc.value)
+    assert "infeasible" in str(exc.value)
+
+
+def test_refinement_never_ends_worse_than_its_start(small, small_problem):
+    from design.refine import refine_numerator
+
+    b, prep = small
+    pb = small_problem
+    r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0)
+    point = tuple(cosine_basis(f, b.dt, pb.n_taps) @ r.coefficients for f in (pb.f_hz, pb.f_harm, pb.f_mid))
+    res = refine_numerator(pb, point, order=2, r_max=0.9, waterbed_db=1.0, peak_sensitivity_db=10.0, max_iter=60)
+    if res.start_feasible:
+        assert res.objective <= res.start_objective * (1 + 1e-12)
+    if res.accepted:
+        assert res.achieved["waterbed_amplification_db"] <= 1.0 + 1e-5
+        assert res.achieved["peak_sensitivity_db"] <= 10.0 + 1e-5
+    # The refined numerator is |G|^2: real, non-negative, its poles inside r_max.
+    h = res.numerator.response(pb.f_hz, b.dt)
+    assert np.all(h >= 0)
+    poles = np.concatenate([np.roots(s[3:]) for s in res.numerator.sos])
+    assert np.all(np.abs(poles) <= 0.9 + 1e-9)
+
+
+def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
+    # Issue 4: "an independent computation for the report's VCM alone, without input
+    # delay, gives about 6.6 %TP" (modal numerators k_g, as the benchmark writes them).
+    from dataclasses import replace
+
+    from design.h2 import lqg_closed_loop_variance
+    from validation.bounds import benchmark_generalized_plant, nrro_h2_limit
+
+    path = ROOT / "problems" / "seed_cases.toml"
+    data = _read_toml(path, (path.resolve(),))
+    b = build(parse_problem(data, str(path)), str(path))
+    v0 = replace(b.vcm_plant, input_delay_s=0.0, mode_numerator="k_g")
+    pv = discretize(v0, b.dt)
+    lim = nrro_h2_limit(pv, None, DisturbanceModel())
+    assert lim.three_sigma_pct == pytest.approx(6.6, abs=0.1)
+    # The limit is a lower envelope: a dearer controller does worse.
+    gp = benchmark_generalized_plant(pv, None, DisturbanceModel())
+    assert lqg_closed_loop_variance(gp, lim.rho * 1e4) >= lim.variance
+
+
+def test_redesign_schema_rejects_bad_values():
+    path = ROOT / "problems" / "redesign_vcm_q.toml"
+    for key, value, expect in (("refine_order", 9, "redesign.refine_order"),
+                               ("grid_log_points", 10, "redesign.grid_log_points"),
+                               ("mismatch_gamma", 1.5, "redesign.mismatch_gamma"),
+                               ("loops", ["vcm", "vcm"], "redesign.loops")):
+        data = _read_toml(path, (path.resolve(),))
+        data["redesign"][key] = value
+        with pytest.raises(ProblemError) as exc:
+            parse_problem(data, str(path))
+        assert any(k == expect for k, _ in exc.value.errors), exc.value.errors
