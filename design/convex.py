@@ -77,6 +77,9 @@ class RdobDesignProblem:
         and ``T_ym = (a + b h) / (1 + beta h)``; approximation (31) sets ``beta = 0``.
     at : numerator values on the three grids at which the exact problem is linearised
         (None: approximation (31)).
+    plant_s0, plant_s0_harm, plant_weight : ``(P, n)`` ``S_0``, ``S_0`` at the harmonics and
+        NRRO weights of the plants whose largest predicted PES variance the robust
+        objective ``pes_variance_worst`` bounds (approximation (31) on each).
     """
 
     f_hz: np.ndarray
@@ -105,6 +108,9 @@ class RdobDesignProblem:
     beta_mid: np.ndarray | None = None
     beta_harm: np.ndarray | None = None
     at: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    plant_s0: np.ndarray | None = None
+    plant_s0_harm: np.ndarray | None = None
+    plant_weight: np.ndarray | None = None
 
     def linearised_at(self, h: np.ndarray, hh: np.ndarray, hm: np.ndarray) -> RdobDesignProblem:
         """The problem posed on the exact sensitivity (30), linearised at the numerator
@@ -148,7 +154,7 @@ def _affine(g: np.ndarray, B: np.ndarray, c: cp.Variable):
 def solve_rdob_q(
     pb: RdobDesignProblem,
     *,
-    objective: Literal["pes_variance", "harmonic_attenuation"] = "pes_variance",
+    objective: Literal["pes_variance", "pes_variance_worst", "harmonic_attenuation"] = "pes_variance",
     waterbed_db: float | None = None,
     peak_sensitivity_db: float | None = None,
     mismatch: bool = True,
@@ -157,9 +163,13 @@ def solve_rdob_q(
     low_band_share: float | None = None,
     solver: str = "CLARABEL",
     verbose: bool = False,
+    allow_inaccurate: bool = False,
 ) -> ConvexResult:
     """Solve the SOCP; raise :class:`InfeasibleError` naming the constraint groups
-    that make it infeasible, :class:`SolverError` on any other non-optimal status."""
+    that make it infeasible, :class:`SolverError` on any other non-optimal status.
+
+    ``allow_inaccurate``: return an ``optimal_inaccurate`` end (its ``status`` says so)
+    for the caller to verify, instead of raising."""
     groups = _build(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
                     stroke_peak_track, low_band_share)
     c, obj, cons = groups["_c"], groups["_objective"], groups["_constraints"]
@@ -172,13 +182,18 @@ def solve_rdob_q(
             warnings.simplefilter("ignore", UserWarning)  # an inaccurate end is raised below, by status
             prob.solve(solver=solver, verbose=verbose)
     except cp.error.SolverError as exc:
-        raise SolverError(f"{solver} failed on the Q-filter problem: {exc}", "solver_error") from exc
+        # A numerical failure is often a feasible set that is empty or has no interior:
+        # name the constraint groups whose removal alone lets the solve succeed.
+        names = _culprits(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
+                          stroke_peak_track, low_band_share, solver, strict=True)
+        hint = f" (it succeeds without: {', '.join(names)}; the limits leave little or no room)" if names else ""
+        raise SolverError(f"{solver} failed on the Q-filter problem{hint}: {exc}", "solver_error") from exc
     if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         raise InfeasibleError(
             "the Q-filter problem is infeasible", _culprits(pb, objective, waterbed_db, peak_sensitivity_db, mismatch,
                                                             stroke_3sigma_track, stroke_peak_track, low_band_share, solver)
         )
-    if prob.status != cp.OPTIMAL:
+    if prob.status != cp.OPTIMAL and not (allow_inaccurate and prob.status == cp.OPTIMAL_INACCURATE):
         raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
     cv = np.asarray(c.value, float)
     stats = prob.solver_stats
@@ -193,8 +208,17 @@ def solve_rdob_q(
     )
 
 
+def _plant_variances(pb: RdobDesignProblem, s, sh, h, hh) -> dict[str, float]:
+    """Predicted PES variance on the nominal and the robust plants: their mean (the
+    ``pes_variance_worst`` objective) and their largest."""
+    v = [float(np.sum(pb.weight * np.abs(s) ** 2) + np.sum(pb.p_harm * np.abs(sh) ** 2))]
+    v += [float(np.sum(wp * np.abs(s0p * (1 - pb.g * h)) ** 2) + np.sum(pb.p_harm * np.abs(s0hp * (1 - pb.g_harm * hh)) ** 2))
+          for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight)]
+    return {"pes_variance_worst": float(np.mean(v)), "pes_variance_max": float(np.max(v))}
+
+
 def _objective_scale(pb: RdobDesignProblem, objective: str) -> float:
-    if objective != "pes_variance":
+    if objective == "harmonic_attenuation":
         return 1.0
     v = evaluate(pb, np.zeros(pb.n_taps + 1))["pes_variance"]
     return 1.0 / v if v > 0 else 1.0
@@ -226,11 +250,29 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     hr, hi = _affine(pb.g_harm, Bh, c)
     shr = cp.multiply(pb.s0_harm.real, hr) - cp.multiply(pb.s0_harm.imag, hi)
     shi = cp.multiply(pb.s0_harm.imag, hr) + cp.multiply(pb.s0_harm.real, hi)
-    if objective == "pes_variance":
+    if objective in ("pes_variance", "pes_variance_worst"):
         w = np.sqrt(pb.weight) / den
         p = np.sqrt(pb.p_harm) / den_h
         obj = cp.sum_squares(cp.multiply(w, sr)) + cp.sum_squares(cp.multiply(w, si)) \
             + cp.sum_squares(cp.multiply(p, shr)) + cp.sum_squares(cp.multiply(p, shi))
+        if objective == "pes_variance_worst":
+            if pb.plant_s0 is None:
+                raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
+            # The mean over the nominal and the listed plants (those worst for the
+            # baseline) of the predicted PES variance |S_0,p (1 - g h)|^2 weighted: a
+            # smooth surrogate of the worst case (the epigraph of the max ends
+            # inaccurate in Clarabel on these data).
+            terms = [cp.multiply(w, sr), cp.multiply(w, si), cp.multiply(p, shr), cp.multiply(p, shi)]
+            for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight):
+                prr = cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im)
+                pri = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
+                phr = cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi)
+                phi = cp.multiply(s0hp.imag, hr) + cp.multiply(s0hp.real, hi)
+                sw = np.sqrt(wp)
+                ph = np.sqrt(pb.p_harm)
+                terms += [cp.multiply(sw, prr), cp.multiply(sw, pri), cp.multiply(ph, phr), cp.multiply(ph, phi)]
+            # one cone for all of it (separate sums of squares end inaccurate in Clarabel)
+            obj = cp.sum_squares(cp.hstack(terms)) / (1 + len(pb.plant_s0))
     else:
         t = cp.Variable(name="t")
         obj = t
@@ -288,8 +330,10 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     return {"_c": c, "_objective": obj, "_constraints": cons}
 
 
-def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, solver) -> tuple[str, ...]:
-    """Constraint groups whose removal alone makes the problem feasible."""
+def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, solver, *,
+              strict: bool = False) -> tuple[str, ...]:
+    """Constraint groups whose removal alone makes the problem feasible (``strict``:
+    only those, possibly none; otherwise all groups when no single one does)."""
     options = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_db,
                "mismatch_bound": mismatch or None, "pzt_stroke_3sigma_pct": s3, "pzt_stroke_peak_pct": speak,
                "pzt_low_band_share": share}
@@ -310,6 +354,8 @@ def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, s
             continue
         if prob.status == cp.OPTIMAL:
             names.append(drop)
+    if strict:
+        return tuple(names)
     return tuple(names) or tuple(k for k, v in options.items() if v is not None)
 
 
@@ -337,6 +383,7 @@ def evaluate_h(pb: RdobDesignProblem, h: np.ndarray, hh: np.ndarray, hm: np.ndar
         "waterbed_amplification_db": float(np.max(20 * np.log10(np.abs(sm) / pb.s_base_mid))),
         "peak_sensitivity_db": float(np.max(20 * np.log10(np.abs(s)))),
         "harmonic_max_abs_s": float(np.max(np.abs(sh))),
+        **(_plant_variances(pb, s, sh, h, hh) if pb.plant_s0 is not None else {}),
         "max_h_over_bound": float(np.max(np.abs(h) / pb.h_bound)) if np.any(np.isfinite(pb.h_bound)) else 0.0,
     }
     if pb.ym_a is not None:

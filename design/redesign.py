@@ -106,6 +106,7 @@ def rdob_problem(
     low_band_hz: float | None = None,
     nonnegative: bool = True,
     reference: DualStageDesign | None = None,
+    objective_plants: list[tuple[int, np.ndarray]] | None = None,
 ) -> RdobDesignProblem:
     """Assemble the convex problem for the Q numerator of ``loop``'s RDOB.
 
@@ -113,7 +114,9 @@ def rdob_problem(
     power [track^2] at ``harmonics_hz``; ``gamma`` the mismatch bound; ``reference``
     the design the waterbed and the low-band share are measured against (default
     ``design``; a joint redesign passes the original baseline so that the limits do
-    not accumulate over its block-coordinate passes).
+    not accumulate over its block-coordinate passes). ``objective_plants`` lists
+    ``(index into plants, NRRO weight on f)`` of the plants whose predicted PES variance
+    the robust objective bounds (their ``S_0`` on the grid and at the harmonics).
     """
     dt = design.dt
     dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
@@ -172,6 +175,15 @@ def rdob_problem(
         denom = np.abs(gp * Mp * s0p)
         with np.errstate(divide="ignore"):
             bound = np.minimum(bound, np.where(denom > 0, gamma / denom, np.inf))
+    robust = None
+    if objective_plants:
+        rows = []
+        for i, w in objective_plants:
+            r = plants[i]
+            s0p = parts(r, f)[0]
+            s0hp = parts(r.at(harmonics_hz), harmonics_hz)[0]
+            rows.append((s0p, s0hp, w))
+        robust = (np.array([x[0] for x in rows]), np.array([x[1] for x in rows]), np.array([x[2] for x in rows]))
     dual = nominal.dual
     return RdobDesignProblem(
         f_hz=f, dt=dt, g=g, s0=s0, weight=weight, f_harm=harmonics_hz, g_harm=gh, s0_harm=s0h, p_harm=rro_power,
@@ -180,6 +192,8 @@ def rdob_problem(
         ym_a_harm=ah if dual else None, ym_b_harm=bh if dual else None,
         low_band_hz=low_band_hz, one_minus_s_base=(1 - ref.sensitivity()) if low_band_hz is not None else None,
         nonnegative=nonnegative, beta=beta_f, beta_mid=beta_m, beta_harm=beta_h,
+        plant_s0=None if robust is None else robust[0], plant_s0_harm=None if robust is None else robust[1],
+        plant_weight=None if robust is None else robust[2],
     )
 
 

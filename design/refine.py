@@ -19,7 +19,7 @@ start; otherwise the start is returned and the report says so.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -191,8 +191,13 @@ def refine_numerator(
     stroke_peak_track: float | None = None,
     low_band_share: float | None = None,
     max_iter: int = 300,
+    worst_cap: float | None = None,
 ) -> RefineResult:
-    """Refine to ``|G|^2`` of order ``order`` (see the module docstring)."""
+    """Refine to ``|G|^2`` of order ``order`` (see the module docstring).
+
+    ``worst_cap``: with the problem's robust plants, also keep their largest predicted
+    PES variance (approximation (31)) within ``worst_cap`` times the convex optimum's.
+    """
     t0 = time.perf_counter()
     conv = evaluate_h(pb, *h_convex, exact=True)
     start = fit_numerator(pb, h_convex[0], order, r_max)
@@ -235,6 +240,13 @@ def refine_numerator(
         if low_band_share is not None and pb.low_band_hz is not None:
             sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
             add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)
+    if worst_cap is not None and pb.plant_s0 is not None:
+        cap_w = worst_cap * conv["pes_variance_worst"]
+        for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight):
+            zero = np.zeros_like(pb.g)
+            sp2, shp2, _, _, _ = _exact_parts(
+                replace(pb, s0=s0p, s0_harm=s0hp, beta=zero, beta_harm=np.zeros_like(pb.g_harm)), h, hh, hm)
+            add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)), cap_w)
     G = ca.vertcat(*g)
     lo, hi = _bounds(order, r_max)
     xs, status, iters = _ipopt({"x": x, "f": f_obj, "g": G}, start.x, lo, hi, np.concatenate(lbg),
@@ -244,6 +256,9 @@ def refine_numerator(
     limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
               "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
               "pzt_low_band_share": low_band_share}
+
+    if worst_cap is not None and pb.plant_s0 is not None:
+        limits["pes_variance_worst"] = worst_cap * conv["pes_variance_worst"]
 
     def feasible(v: dict[str, float], num: IirNumerator) -> bool:
         ok = all(v.get(k, -np.inf) <= lim + 1e-6 * max(1.0, abs(lim)) for k, lim in limits.items() if lim is not None)

@@ -1089,7 +1089,8 @@ def quantisation_effects(built: Built, filters_doc: dict, *, with_margins: bool 
       [dB] on the nominal plant and over the plant set, and the ``peak_sensitivity_db``
       constraint if the problem has one;
     - the margins of ``C_v P_v`` and ``C_m P_m`` on the nominal full-order plant, before
-      and after (``with_margins``);
+      and after (``with_margins``; the baseline candidate only, the margin search being
+      the slow part);
     - the sections whose poles leave the unit circle once quantised.
 
     Only coefficient quantisation: signal round-off and overflow are not modelled.
@@ -1150,7 +1151,7 @@ def quantisation_effects(built: Built, filters_doc: dict, *, with_margins: bool 
             pv_sys,
             pm_sys if dual else None,
             limits.get("peak_sensitivity_db"),
-            with_margins,
+            with_margins and cand == built.baseline_name,  # margins (the slow part) for the baseline only
         )
     return out
 

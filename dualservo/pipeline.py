@@ -112,8 +112,10 @@ def _no_metrics() -> dict:
     )
 
 
-def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False, cache=None) -> Outcome:
-    """Run one problem file; on bad input nothing of it is written."""
+def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False, cache=None,
+                quantisation: bool = True) -> Outcome:
+    """Run one problem file; on bad input nothing of it is written. ``quantisation``
+    False leaves out the fixed-point analysis of result.json (the exports stay)."""
     t0 = time.perf_counter()
     name = Path(path).stem
     try:
@@ -135,9 +137,10 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     timings.setdefault("validation", 0.0)
     extra_filters = result.pop("_extra_filters", None)
     filters = filters_document(built, extra_filters)
-    t = time.perf_counter()
-    result["quantisation"] = quantisation_effects(built, filters)
-    timings["quantisation"] = time.perf_counter() - t
+    if quantisation:
+        t = time.perf_counter()
+        result["quantisation"] = quantisation_effects(built, filters)
+        timings["quantisation"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])
     failed |= any(not c["pass"] for c in result.get("seed_checks", []))

@@ -245,9 +245,13 @@ class RedesignSpec(_Strict):
     loops: Annotated[list[Literal["vcm", "pzt"]], Field(min_length=1, max_length=2)] = Field(
         description="which RDOB numerators to redesign, in the order they are solved"
     )
-    objective: Literal["pes_variance", "harmonic_attenuation"] = Field(
+    objective: Literal["pes_variance", "pes_variance_worst", "harmonic_attenuation"] = Field(
         "pes_variance",
-        description="expected PES variance [track^2] (NRRO spectra + RRO harmonics), or the largest |S| at the harmonics [-]",
+        description="expected PES variance [track^2] (NRRO spectra + RRO harmonics) on the nominal plant, or its "
+        "largest value over the nominal and the worst_plants plants, or the largest |S| at the harmonics [-]",
+    )
+    worst_plants: Annotated[int, Field(ge=1, le=54)] = Field(
+        6, description="pes_variance_worst: how many plants of the set, those worst for the baseline, it bounds [-]"
     )
     vcm_half_taps: Annotated[int, Field(ge=1, le=200)] = Field(
         24, description="K of the VCM-loop FIR numerator: 2K+1 taps, K forward steps borrowed [samples]"
@@ -265,6 +269,10 @@ class RedesignSpec(_Strict):
     mismatch_gamma: Annotated[float, Field(gt=0, lt=1)] = Field(
         0.5, description="default bound on the model-mismatch term of eq. (30) on every plant [-] "
         "(a mismatch_bound constraint overrides it)"
+    )
+    vcm_mismatch_gamma: Annotated[float, Field(gt=0, lt=1)] | None = Field(
+        None, description="a tighter design bound on the VCM loop's mismatch term of eq. (30) [-] (default: as the "
+        "mismatch_bound constraint)"
     )
     low_band_hz: PositiveFloat = Field(720.0, description="upper edge of the band the PZT is kept out of [Hz]")
     solver: Literal["CLARABEL", "SCS"] = Field("CLARABEL", description="conic solver of the convex problems")
@@ -427,11 +435,23 @@ def parse_problem(data: dict, path: str = "<problem>") -> Problem:
 
 
 def _merge(base: dict, over: dict) -> dict:
-    """Tables merge key by key; any other value (arrays included) replaces."""
+    """Tables merge key by key; ``[[assumptions]]`` merge by their ``key`` (an entry
+    for the same key replaces, a new one is appended); any other value replaces."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        elif k == "assumptions" and _keyed(v) and _keyed(out.get(k)):
+            merged = {a["key"]: a for a in out[k]}
+            merged.update({a["key"]: a for a in v})
+            out[k] = list(merged.values())
+        else:
+            out[k] = v
     return out
+
+
+def _keyed(v) -> bool:
+    return isinstance(v, list) and all(isinstance(a, dict) and isinstance(a.get("key"), str) for a in v)
 
 
 def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
@@ -464,7 +484,8 @@ def load_problem(path: str | Path) -> Problem:
     """Read and validate a problem file.
 
     ``extends = "other.toml"`` starts from another problem (relative path): its tables
-    are merged key by key with this file's, and this file's other values replace its.
+    are merged key by key with this file's, its ``[[assumptions]]`` by their ``key``,
+    and this file's other values replace its.
     """
     path = Path(path)
     data = _read_toml(path, (path.resolve(),))

@@ -11,7 +11,7 @@ loop's problem convex with the other loop fixed (``redesign.sweeps``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from design.plants import discretize
 from design.redesign import LoopResponses, harmonic_grid, rdob_problem, with_numerator
 from dualservo.build import Built
 from dualservo.problem import ProblemError
+from dualservo.progress import steps as progress_steps
 from dualservo.studies import _margins, candidate_constraints, result_candidate
 from validation.bounds import nrro_h2_limit
 from validation.disturbances import DisturbanceModel, nss_rro_sequence
@@ -85,6 +86,10 @@ class Prepared:
     model: DisturbanceModel
     limits: dict[str, float | None]
     gamma: float
+    vcm_gamma: float | None = None  # a tighter design bound for the VCM loop's mismatch term
+
+    def gamma_for(self, loop: str) -> float:
+        return self.vcm_gamma if (loop == "vcm" and self.vcm_gamma is not None) else self.gamma
 
 
 def prepare(built: Built) -> Prepared:
@@ -114,7 +119,8 @@ def prepare(built: Built) -> Prepared:
         "low_band_share": backed_off("pzt_low_band_share"),
     }
     return Prepared(f, k / (N * dt), power, nrro_weight(f, freqresp(pv, f), model, dt), pv, pm, plants, model,
-                    limits, lim.get("mismatch_bound", r.mismatch_gamma) * (1 - BACK_OFF_REL))
+                    limits, lim.get("mismatch_bound", r.mismatch_gamma) * (1 - BACK_OFF_REL),
+                    None if r.vcm_mismatch_gamma is None else r.vcm_mismatch_gamma * (1 - BACK_OFF_REL))
 
 
 def loop_problem(built: Built, prep: Prepared, design: DualStageDesign, loop: str,
@@ -124,10 +130,20 @@ def loop_problem(built: Built, prep: Prepared, design: DualStageDesign, loop: st
     r = built.problem.redesign
     nominal = LoopResponses(design, prep.pv, prep.pm if design.dual_stage else None, prep.f)
     plants = [nominal.for_plant(pv, pm if design.dual_stage else None) for pv, pm in prep.plants]
+    chosen = None
+    if r.objective == "pes_variance_worst":
+        # The plants with the largest predicted NRRO variance under the reference design.
+        ref = reference or design
+        ref_nom = LoopResponses(ref, prep.pv, prep.pm if ref.dual_stage else None, prep.f)
+        weights = [nrro_weight(prep.f, freqresp(pv, prep.f), prep.model, built.dt) for pv, _ in prep.plants]
+        var = [float(np.sum(w * np.abs(ref_nom.for_plant(pv, pm if ref.dual_stage else None).sensitivity()) ** 2))
+               for w, (pv, pm) in zip(weights, prep.plants)]
+        order = np.argsort(var)[::-1][: r.worst_plants]
+        chosen = [(int(i), weights[i]) for i in order]
     return rdob_problem(
         design, loop, nominal, plants, weight=prep.weight, harmonics_hz=prep.f_harm, rro_power=prep.rro_power,
-        n_taps=getattr(r, f"{loop}_half_taps"), gamma=prep.gamma,
-        low_band_hz=r.low_band_hz if design.dual_stage else None, reference=reference,
+        n_taps=getattr(r, f"{loop}_half_taps"), gamma=prep.gamma_for(loop),
+        low_band_hz=r.low_band_hz if design.dual_stage else None, reference=reference, objective_plants=chosen,
     )
 
 
@@ -186,9 +202,15 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
     """
     r = built.problem.redesign
     design, steps = start, []
+    full = prep.limits["waterbed_db"]
     for sweep in range(r.sweeps):
-        for loop in r.loops:
+        for i, loop in enumerate(r.loops):
             pb0 = loop_problem(built, prep, design, loop, reference=start)
+            if full is not None and sweep == 0:
+                # The waterbed budget (against the baseline) is shared out over the first
+                # pass: loop i may use (i + 1) / n of it, so a later loop is not left with
+                # an empty feasible set where an earlier one used it all.
+                prep = replace(prep, limits={**prep.limits, "waterbed_db": full * (i + 1) / len(r.loops)})
             baseline = _baseline_values(pb0, design, loop)
             dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
             point = tuple(np.real(dob.q_filter.h_response(f, built.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid))
@@ -196,7 +218,8 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
                 approx = _solve(pb0, prep, loop, r)
             except ProblemError:
                 approx = None
-            best, best_obj, k = None, baseline["pes_variance"] if r.objective == "pes_variance" else np.inf, 0
+            key = OBJECTIVE_KEY[r.objective]
+            best, best_obj, k = None, baseline.get(key, np.inf) if key != "harmonic_max_abs_s" else np.inf, 0
             stopped = ""
             for k in range(MAX_PASSES):
                 pb = pb0.linearised_at(*point)
@@ -215,7 +238,11 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
                 if broken:
                     raise ProblemError("", [("constraints", f"{loop} loop, pass {k + 1}: the exact sensitivity (30) "
                                              f"breaks {', '.join(broken)}")])
-                obj = exact["pes_variance"] if r.objective == "pes_variance" else exact["harmonic_max_abs_s"]
+                obj = exact[key]
+                if res.status != "optimal":
+                    stopped = (stopped + "; " if stopped else "") + (
+                        f"pass {k + 1} ended {res.status}: its point was checked against every limit "
+                        "on the exact sensitivity (30)")
                 improved = best is None or obj < best_obj * (1 - 1e-3)
                 if best is None or obj < best_obj:
                     best, best_obj, best_exact = res, obj, exact
@@ -225,10 +252,13 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
                             approx=None if approx is None else approx.achieved, note=stopped)
             design = with_numerator(design, loop, best.coefficients, name)
             steps.append(step)
+            prep = replace(prep, limits={**prep.limits, "waterbed_db": full})
     return design, steps
 
 
 MAX_PASSES = 6
+OBJECTIVE_KEY = {"pes_variance": "pes_variance", "pes_variance_worst": "pes_variance_worst",
+                 "harmonic_attenuation": "harmonic_max_abs_s"}
 
 
 def _solve(pb: RdobDesignProblem, prep: Prepared, loop: str, r) -> ConvexResult:
@@ -238,6 +268,7 @@ def _solve(pb: RdobDesignProblem, prep: Prepared, loop: str, r) -> ConvexResult:
             peak_sensitivity_db=prep.limits["peak_sensitivity_db"], mismatch=True,
             stroke_3sigma_track=prep.limits["stroke_3sigma_track"], stroke_peak_track=prep.limits["stroke_peak_track"],
             low_band_share=prep.limits["low_band_share"] if loop == "pzt" else None, solver=r.solver,
+            allow_inaccurate=True,  # then verified: convex_redesign checks every exact limit and records it
         )
     except InfeasibleError as exc:
         raise ProblemError("", [("constraints", f"the {loop}-loop Q-filter problem is infeasible; "
@@ -259,7 +290,9 @@ def refine_design(built: Built, prep: Prepared, start: DualStageDesign, name: st
         dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
         point = tuple(np.real(dob.q_filter.h_response(f, built.dt)) for f in (pb.f_hz, pb.f_harm, pb.f_mid))
         res = refine_numerator(
-            pb, point, order=r.refine_order, r_max=r.refine_pole_radius, objective=r.objective,
+            pb, point, order=r.refine_order, r_max=r.refine_pole_radius,
+            objective="harmonic_attenuation" if r.objective == "harmonic_attenuation" else "pes_variance",
+            worst_cap=None if r.objective != "pes_variance_worst" else 1.0,
             waterbed_db=prep.limits["waterbed_db"], peak_sensitivity_db=prep.limits["peak_sensitivity_db"],
             stroke_3sigma_track=prep.limits["stroke_3sigma_track"], stroke_peak_track=prep.limits["stroke_peak_track"],
             low_band_share=prep.limits["low_band_share"] if loop == "pzt" else None, max_iter=r.refine_max_iter,
@@ -296,7 +329,7 @@ def frequency_checks(built: Built, prep: Prepared, design: DualStageDesign, base
             continue
         pb = loop_problem(built, prep, design, loop)
         h = np.abs(dob.q_filter.h_response(pb.f_hz, dt))
-        mm = max(mm, float(prep.gamma * np.max(h / pb.h_bound)))
+        mm = max(mm, float(prep.gamma_for(loop) * np.max(h / pb.h_bound)))
     out["mismatch_bound"] = mm
     if design.dual_stage:
         base = LoopResponses(baseline, prep.pv, prep.pm, prep.f)
@@ -335,8 +368,10 @@ def _targets(cands: list[dict], baseline: str) -> list[dict]:
             continue
         rp = c["worst_case"]["pes_3sigma_pct"] / base["worst_case"]["pes_3sigma_pct"]
         rr = c["metrics"]["rpe_pp_pct"] / base["metrics"]["rpe_pp_pct"]
+        stable = c["closed_loop_stable"]  # a worst case over the stable plants only is no worst case
         out.append({"candidate": c["name"], "worst_pes_3sigma_ratio": rp, "worst_pes_3sigma_target": 0.9,
-                    "met_pes": rp <= 0.9, "rpe_pp_ratio": rr, "rpe_pp_target": 1.0, "met_rpe": rr <= 1.0})
+                    "met_pes": stable and rp <= 0.9, "rpe_pp_ratio": rr, "rpe_pp_target": 1.0,
+                    "met_rpe": stable and rr <= 1.0, "stable_on_every_plant": stable})
     return out
 
 
@@ -375,7 +410,7 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     dist = make_disturbances(p.validation, built.dt, p.timing.sectors)
     t = time.perf_counter()
     evals: dict[str, CandidateEvaluation] = {}
-    for c in steps(p.candidates, "validation (candidates x plants)", enabled=progress):
+    for c in progress_steps(p.candidates, "validation (candidates x plants)", enabled=progress):
         evals[c.name] = evaluate_candidate(
             c.name, designs[c.name], built.cases, dist, period=p.timing.sectors,
             stroke_limit_track=p.validation.stroke_limit_track, saturate=p.validation.saturate, jobs=jobs, cache=cache,
@@ -396,7 +431,8 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         "grid_points": int(prep.f.size),
         "targets": _targets(candidates, base_name),
     }
-    sections = redesign_sections(built, prep, designs, base_name, steps, refinements, bode, h2, record)
+    nrpe = {c["name"]: c["metrics"]["nrpe_3sigma_pct"] for c in candidates}
+    sections = redesign_sections(built, prep, designs, base_name, steps, refinements, bode, h2, record, nrpe)
     html_text = render_validation_report(
         p.title, p.description, evals, base_name, constraints=constraints, margins=margins,
         spectrum_max_hz=p.validation.spectrum_max_hz, figure_set="all", timings=timings,
@@ -423,6 +459,9 @@ def _step_record(s: LoopStep) -> dict:
         "loop": s.loop, "sweep": s.sweep, "status": res.status, "solver": res.solver, "solve_time_s": res.solve_time_s,
         "iterations": res.iterations, "passes": s.passes, "note": s.note, "taps": int(res.taps.size),
         "predicted_pes_3sigma_pct": _pct3(s.exact["pes_variance"]),
+        "predicted_worst_pes_3sigma_pct": _pct3(s.exact["pes_variance_worst"]) if "pes_variance_worst" in s.exact else None,
+        "start_worst_pes_3sigma_pct": _pct3(s.baseline["pes_variance_worst"]) if "pes_variance_worst" in s.baseline
+        else None,
         "predicted_pes_3sigma_pct_under_31": None if s.approx is None else _pct3(s.approx["pes_variance"]),
         "start_pes_3sigma_pct": _pct3(s.baseline["pes_variance"]),
         "exact": s.exact, "start": s.baseline,

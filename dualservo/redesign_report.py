@@ -13,7 +13,8 @@ from validation.report import Page
 __all__ = ["redesign_sections"]
 
 
-def redesign_sections(built, prep, designs: dict, baseline: str, steps, refinements, bode: dict, h2, record: dict):
+def redesign_sections(built, prep, designs: dict, baseline: str, steps, refinements, bode: dict, h2, record: dict,
+                      nrpe: dict[str, float | None]):
     dt, N = built.dt, built.problem.timing.sectors
     r = built.problem.redesign
 
@@ -84,7 +85,10 @@ def redesign_sections(built, prep, designs: dict, baseline: str, steps, refineme
         page.heading("Gap to the H2 limit")
         page.text(f"The least NRPE3σ any LTI controller reaches on the nominal {record['h2_limit']['plant']} plant "
                   f"under the benchmark's NRRO models (LQG with vanishing control weight, exact Lyapunov variance): "
-                  f"{h2.three_sigma_pct:.3f} %TP.")
+                  f"{h2.three_sigma_pct:.3f} %TP. Each candidate's measured NRPE3σ (time domain, nominal plant) "
+                  "and its gap to that limit:")
+        page.table(["candidate", "NRPE3σ [%TP]", "H2 limit [%TP]", "gap [%TP]"],
+                   [[n, v, h2.three_sigma_pct, None if v is None else v - h2.three_sigma_pct] for n, v in nrpe.items()])
         rows = [[t["candidate"], t["worst_pes_3sigma_ratio"], "yes" if t["met_pes"] else "no", t["rpe_pp_ratio"],
                  "yes" if t["met_rpe"] else "no"] for t in record["targets"]]
         if rows:

@@ -84,14 +84,15 @@ def test_duals_are_shadow_prices(small_problem):
     # Make the scalar PZT 3-sigma cone active; its dual must equal -dp*/dlimit.
     pb = small_problem
     free = solve_rdob_q(pb, mismatch=True)
-    s3 = 0.995 * free.achieved["pzt_stroke_3sigma_track"]
+    s3 = 0.997 * free.achieved["pzt_stroke_3sigma_track"]
     r0 = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3)
     assert r0.achieved["pzt_stroke_3sigma_track"] == pytest.approx(s3, rel=1e-5)  # active
     lam = float(r0.duals["pzt_stroke_3sigma"][0])
     assert lam > 0
     d = 1e-4 * s3
     r1 = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3 + d)
-    slope = (r0.objective - r1.objective) / d
+    rm = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3 - d)
+    slope = (rm.objective - r1.objective) / (2 * d)  # central difference of p*(limit)
     assert lam == pytest.approx(slope, rel=0.02)
     # Complementary slackness on the box 0 <= h <= 1 and the mismatch bound.
     h = cosine_basis(pb.f_hz, pb.dt, pb.n_taps) @ r0.coefficients
@@ -172,3 +173,20 @@ def test_redesign_schema_rejects_bad_values():
         with pytest.raises(ProblemError) as exc:
             parse_problem(data, str(path))
         assert any(k == expect for k, _ in exc.value.errors), exc.value.errors
+
+
+def test_robust_objective_does_not_worsen_the_worst_plants():
+    # pes_variance_worst: the mean predicted PES variance over the nominal and the plants
+    # worst for the baseline; the optimum is no worse there than the baseline's q0.
+    path = ROOT / "problems" / "redesign_vcm_q.toml"
+    data = _read_toml(path, (path.resolve(),))
+    data["plant_set"] = {"variations": "ver2", "loop_gains": [1.0]}
+    data["redesign"].update({"grid_log_points": 300, "grid_points_per_harmonic": 3, "vcm_half_taps": 12,
+                             "objective": "pes_variance_worst", "worst_plants": 3})
+    data["validation"]["revolutions"] = 10
+    b = build(parse_problem(data, str(path)), str(path))
+    prep = prepare(b)
+    design, (step,) = convex_redesign(b, prep, b.candidates[b.baseline_name], "c")
+    assert step.problem.plant_s0.shape[0] == 3
+    assert step.exact["pes_variance_worst"] <= step.baseline["pes_variance_worst"] * (1 + 1e-9)
+    assert step.exact["pes_variance_max"] >= step.exact["pes_variance_worst"]

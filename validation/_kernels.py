@@ -18,22 +18,28 @@ def _ss_out(C, D, x, u, out, nc):
     """out[c] = C x[:, c] + D u[c]"""
     n = C.shape[0]
     for c in range(nc):
-        acc = D * u[c]
-        for i in range(n):
-            acc += C[i] * x[i, c]
-        out[c] = acc
+        out[c] = D * u[c]
+    for i in range(n):
+        g = C[i]
+        if g != 0.0:
+            for c in range(nc):
+                out[c] += g * x[i, c]
 
 
 @njit(cache=True, fastmath=False)
 def _ss_update(A, B, x, u, tmp, nc):
     """x <- A x + B u (shared matrices)."""
     n = A.shape[0]
+    # The case index innermost, contiguous: the loops over c vectorise.
     for i in range(n):
+        b = B[i]
         for c in range(nc):
-            acc = B[i] * u[c]
-            for j in range(n):
-                acc += A[i, j] * x[j, c]
-            tmp[i, c] = acc
+            tmp[i, c] = b * u[c]
+        for j in range(n):
+            a = A[i, j]
+            if a != 0.0:
+                for c in range(nc):
+                    tmp[i, c] += a * x[j, c]
     for i in range(n):
         for c in range(nc):
             x[i, c] = tmp[i, c]
@@ -44,10 +50,10 @@ def _plant_out(C, x, out, nc):
     """out[c] = C[:, c] . x[:, c] (per-case matrices, D = 0)."""
     n = C.shape[0]
     for c in range(nc):
-        acc = 0.0
-        for i in range(n):
-            acc += C[i, c] * x[i, c]
-        out[c] = acc
+        out[c] = 0.0
+    for i in range(n):
+        for c in range(nc):
+            out[c] += C[i, c] * x[i, c]
 
 
 @njit(cache=True, fastmath=False)
@@ -56,10 +62,10 @@ def _plant_update(A, B, x, u, tmp, nc):
     n = A.shape[0]
     for i in range(n):
         for c in range(nc):
-            acc = B[i, c] * u[c]
-            for j in range(n):
-                acc += A[i, j, c] * x[j, c]
-            tmp[i, c] = acc
+            tmp[i, c] = B[i, c] * u[c]
+        for j in range(n):
+            for c in range(nc):
+                tmp[i, c] += A[i, j, c] * x[j, c]
     for i in range(n):
         for c in range(nc):
             x[i, c] = tmp[i, c]

@@ -72,10 +72,20 @@ def lines(
     return fig
 
 
-def histogram(samples: Mapping[str, np.ndarray], title: str, *, x_title: str, limit: float | None = None) -> go.Figure:
+def histogram(samples: Mapping[str, np.ndarray], title: str, *, x_title: str, limit: float | None = None,
+              bins: int = 80) -> go.Figure:
+    """Histograms binned here on common edges (the page carries counts, not samples)."""
     fig = go.Figure()
-    for name, s in samples.items():
-        fig.add_trace(go.Histogram(x=s, name=name, opacity=0.6, nbinsx=80))
+    finite = [np.asarray(s)[np.isfinite(s)] for s in samples.values()]
+    lo = min((float(f.min()) for f in finite if f.size), default=-1.0)
+    hi = max((float(f.max()) for f in finite if f.size), default=1.0)
+    if limit is not None:
+        lo, hi = min(lo, -limit), max(hi, limit)
+    edges = np.linspace(lo, hi, bins + 1)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    for name, s in zip(samples, finite):
+        counts, _ = np.histogram(s, edges)
+        fig.add_trace(go.Bar(x=centres, y=counts, name=name, opacity=0.6, width=float(edges[1] - edges[0])))
     if limit is not None:
         for v in (-limit, limit):
             fig.add_vline(x=v, line_dash="dash", annotation_text="stroke limit")
