@@ -32,15 +32,16 @@ def instance(n_log: int, per_harmonic: int, half_taps: int):
 
 def main() -> None:
     print("Convex VCM-loop Q problem (Clarabel; waterbed 1 dB, peak 10 dB, mismatch on 54 plants, stroke)")
-    print(f"{'grid points':>11} {'FIR taps':>8} {'variables':>9} {'solve [s]':>9} {'wall [s]':>8} {'iters':>5}")
+    print(f"{'grid points':>11} {'FIR taps':>8} {'variables':>9} {'solve [s]':>9} {'wall [s]':>8} {'iters':>5} status")
     for n_log, per in ((300, 3), (1200, 9), (3000, 15)):
         for K in (8, 24, 48):
             b, prep, pb = instance(n_log, per, K)
             t = time.perf_counter()
             r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, stroke_3sigma_track=0.197,
-                             stroke_peak_track=0.197)
+                             stroke_peak_track=0.197, allow_inaccurate=True)
             wall = time.perf_counter() - t
-            print(f"{pb.f_hz.size:>11} {2 * K + 1:>8} {K + 1:>9} {r.solve_time_s:>9.3f} {wall:>8.2f} {r.iterations:>5}")
+            print(f"{pb.f_hz.size:>11} {2 * K + 1:>8} {K + 1:>9} {r.solve_time_s:>9.3f} {wall:>8.2f} {r.iterations:>5} "
+                  f"{r.status}")
     print()
     print("CasADi/IPOPT refinement (limited-memory Hessian) on the 1200-point grid, from the 49-tap convex optimum")
     print(f"{'order of G':>10} {'wall [s]':>8} {'iters':>5} {'status':>28} {'kept':>5}")

@@ -81,24 +81,47 @@ def _iir(k, x_hist, y_hist, num, den, delay, nc, out):
     Ly = y_hist.shape[0]
     for c in range(nc):
         out[c] = 0.0
+    # one modulo per call, then a wrap by comparison: a division per tap costs about
+    # as much as the tap's multiply-adds over all cases
+    jj = (k - delay) % Lx
     for j in range(num.shape[0]):
-        jj = (k - delay - j) % Lx
         g = num[j]
         for c in range(nc):
             out[c] += g * x_hist[jj, c]
+        jj -= 1
+        if jj < 0:
+            jj += Lx
+    ii = (k - 1) % Ly
     for i in range(1, den.shape[0]):
-        ii = (k - i) % Ly
         g = den[i]
         for c in range(nc):
             out[c] -= g * y_hist[ii, c]
+        ii -= 1
+        if ii < 0:
+            ii += Ly
     ik = k % Ly
     for c in range(nc):
         y_hist[ik, c] = out[c]
 
 
+@njit(cache=True)
+def _same_filter(nq, dq, Dq, nh, dh, Dh, m):
+    """True when h is q (the report's Q filter): then ``Dq = Dh + m`` and, by
+    linearity, ``d_hat = F(aN z^-Dq d_hat + (1 - aN) z^-Dh w)`` needs one filter F."""
+    if nq.shape[0] != nh.shape[0] or dq.shape[0] != dh.shape[0] or Dq != Dh + m:
+        return False
+    for i in range(nq.shape[0]):
+        if nq[i] != nh[i]:
+            return False
+    for i in range(dq.shape[0]):
+        if dq[i] != dh[i]:
+            return False
+    return True
+
+
 @njit(cache=True, fastmath=False)
 def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh, dh, Dh,
-               hw, hd, yq, yh, sq, sh, dhat, a_tmp, nc):
+               hw, hd, yq, yh, sq, sh, dhat, a_tmp, nc, same, hv):
     """Disturbance estimate d_hat[k] of one RDOB for all cases.
 
     w = P_n^-1 y_hat - z^-m u;  d_hat = aN (nq/dq) z^-Dq d_hat + (1 - aN) (nh/dh) z^-Dh w.
@@ -113,9 +136,21 @@ def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh,
     iu_m = (k - m) % Lu
     for c in range(nc):
         hw[iw, c] = a_tmp[c] - u_hist[iu_m, c]
+    idk = k % hd.shape[0]
+    if same:
+        # One pass of the shared filter over v = aN d_hat(k - Dq) + (1 - aN) w(k - Dh).
+        iv = k % hv.shape[0]
+        jd = (k - Dq) % hd.shape[0]
+        jw = (k - Dh) % Lw
+        for c in range(nc):
+            hv[iv, c] = aN * hd[jd, c] + (1.0 - aN) * hw[jw, c]
+        _iir(k, hv, yq, nq, dq, 0, nc, sq)
+        for c in range(nc):
+            dhat[c] = sq[c]
+            hd[idk, c] = dhat[c]
+        return
     _iir(k, hd, yq, nq, dq, Dq, nc, sq)
     _iir(k, hw, yh, nh, dh, Dh, nc, sh)
-    idk = k % hd.shape[0]
     for c in range(nc):
         dhat[c] = aN * sq[c] + (1.0 - aN) * sh[c]
         hd[idk, c] = dhat[c]
@@ -145,6 +180,9 @@ def _run_chunk(
     hwm = np.zeros((m_Dh + m_nh.shape[0], nc)); hdm = np.zeros((m_Dq + m_nq.shape[0], nc))
     yqm = np.zeros((m_dq.shape[0], nc)); yhm = np.zeros((m_dh.shape[0], nc))
     sq = np.zeros(nc); sh = np.zeros(nc)
+    v_same = _same_filter(v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh, v_m)
+    m_same = _same_filter(m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh, m_m)
+    hvv = np.zeros((v_nq.shape[0], nc)); hvm = np.zeros((m_nq.shape[0], nc))
     uvh = np.zeros((v_m + 1, nc)); umh = np.zeros((m_m + 1, nc))
     yv = np.zeros(nc); ym = np.zeros(nc); e = np.zeros(nc); ev = np.zeros(nc); neg = np.zeros(nc)
     uv = np.zeros(nc); um = np.zeros(nc); uv_tot = np.zeros(nc); ymh = np.zeros(nc)
@@ -165,7 +203,7 @@ def _run_chunk(
                 for c in range(nc):
                     neg[c] = -e[c]
                 _rdob_step(k, neg, umh, Aim, Bim, Cim, Dim, xim, tim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh,
-                           m_Dh, hwm, hdm, yqm, yhm, sq, sh, dm, atmp, nc)
+                           m_Dh, hwm, hdm, yqm, yhm, sq, sh, dm, atmp, nc, m_same, hvm)
                 for c in range(nc):
                     um[c] -= dm[c]
             for c in range(nc):
@@ -189,7 +227,7 @@ def _run_chunk(
             for c in range(nc):
                 neg[c] = -ev[c]
             _rdob_step(k, neg, uvh, Aiv, Biv, Civ, Div, xiv, tiv, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
-                       hwv, hdv, yqv, yhv, sq, sh, dv, atmp, nc)
+                       hwv, hdv, yqv, yhv, sq, sh, dv, atmp, nc, v_same, hvv)
             for c in range(nc):
                 uv[c] -= dv[c]
         iu = k % uvh.shape[0]
