@@ -13,7 +13,7 @@ from numba import njit, prange
 __all__ = ["simulate_chunks"]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _ss_out(C, D, x, u, out, nc):
     """out[c] = C x[:, c] + D u[c]"""
     n = C.shape[0]
@@ -26,7 +26,7 @@ def _ss_out(C, D, x, u, out, nc):
                 out[c] += g * x[i, c]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _ss_update(A, B, x, u, tmp, nc):
     """x <- A x + B u (shared matrices)."""
     n = A.shape[0]
@@ -45,7 +45,7 @@ def _ss_update(A, B, x, u, tmp, nc):
             x[i, c] = tmp[i, c]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _plant_out(C, x, out, nc):
     """out[c] = C[:, c] . x[:, c] (per-case matrices, D = 0)."""
     n = C.shape[0]
@@ -56,7 +56,7 @@ def _plant_out(C, x, out, nc):
             out[c] += C[i, c] * x[i, c]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _plant_update(A, B, x, u, tmp, nc):
     """x <- A x + B u with per-case A[i, j, c], B[i, c]."""
     n = A.shape[0]
@@ -71,7 +71,7 @@ def _plant_update(A, B, x, u, tmp, nc):
             x[i, c] = tmp[i, c]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _iir(k, x_hist, y_hist, num, den, delay, nc, out):
     """out[c] = (num/den)(x delayed by ``delay``) at step k; x_hist holds x, y_hist the output.
 
@@ -119,7 +119,7 @@ def _same_filter(nq, dq, Dq, nh, dh, Dh, m):
     return True
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh, dh, Dh,
                hw, hd, yq, yh, sq, sh, dhat, a_tmp, nc, same, hv):
     """Disturbance estimate d_hat[k] of one RDOB for all cases.
@@ -156,7 +156,7 @@ def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh,
         hd[idk, c] = dhat[c]
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath={"contract"})
 def _run_chunk(
     d_force, d_out, d_noise,
     Av, Bv, Cv, Am, Bm, Cm, has_pzt,
