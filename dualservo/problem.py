@@ -220,6 +220,11 @@ class ValidationSpec(_Strict):
 
     revolutions: Annotated[int, Field(ge=1)] = Field(1000, description="simulated revolutions [-]")
     seed: int = Field(1, description="seed of the disturbance realisation (numpy SeedSequence) [-]")
+    extra_seeds: Annotated[list[int], Field(max_length=64)] = Field(
+        default_factory=list,
+        description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the headline "
+        "metrics stay those of `seed`",
+    )
     sources: list[Literal["sensor_noise", "force", "flutter", "rro"]] = Field(
         ["sensor_noise", "force", "flutter", "rro"], description="disturbance sources switched on"
     )

@@ -24,7 +24,7 @@ from design.redesign import LoopResponses, harmonic_grid, rdob_problem, with_num
 from dualservo.build import Built
 from dualservo.problem import ProblemError
 from dualservo.progress import steps as progress_steps
-from dualservo.studies import _margins, candidate_constraints, result_candidate
+from dualservo.studies import _margins, candidate_constraints, result_candidate, sweep_seeds
 from validation.bounds import nrro_h2_limit
 from validation.disturbances import DisturbanceModel, nss_rro_sequence
 from validation.spectral import flutter_psd, variance_grid
@@ -446,6 +446,9 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
                         "constraints_held": all(x["satisfied"] for x in c["constraints"])})
     result = {"candidates": candidates, "plants": len(built.cases), "bounds": {"nrpe_3sigma_pct": h2.three_sigma_pct},
               "redesign": record, "samples_simulated": sum(ev.samples for ev in evals.values())}
+    sweep = sweep_seeds(built, evals, jobs=jobs, timings=timings)
+    if sweep:
+        result["seed_sweep"] = sweep
     return result, html_text, summary
 
 

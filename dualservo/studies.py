@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from design.plants import discretize
 from dualservo.build import Built
 from dualservo.progress import steps
-from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances
+from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep
 from validation.study_report import render_validation_report
 
 __all__ = ["run_study", "candidate_constraints", "result_candidate"]
@@ -109,5 +111,31 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
                         "constraints_held": all(x["satisfied"] for x in c["constraints"])})
     result = {"candidates": candidates, "plants": len(built.cases),
               "samples_simulated": sum(ev.samples for ev in evals.values())}
+    sweep = sweep_seeds(built, evals, jobs=jobs, timings=timings)
+    if sweep:
+        result["seed_sweep"] = sweep
     return result, html_text, summary
+
+
+def sweep_seeds(built: Built, evals: dict[str, CandidateEvaluation], *, jobs: int, timings: dict) -> dict:
+    """``validation.extra_seeds``: each candidate on each further disturbance seed, and
+    the spread of its worst-case PES3σ and RPEpp over all seeds (the problem's included)."""
+    spec = built.problem.validation
+    if not spec.extra_seeds:
+        return {}
+    t = time.perf_counter()
+    out = {}
+    for name, ev in evals.items():
+        runs = seed_sweep(ev, built.candidates[name], built.cases, spec, built.dt, built.problem.timing.sectors,
+                          jobs=jobs)
+        first = {"seed": spec.seed, "nominal": None if ev.nominal is None else ev.nominal.as_dict(),
+                 "worst_case": None if ev.worst is None else ev.worst.as_dict(), "diverged": 0}
+        runs = [first] + runs
+        worst = [r["worst_case"]["pes_3sigma_pct"] for r in runs if r["worst_case"]]
+        rpe = [r["worst_case"]["rpe_pp_pct"] for r in runs if r["worst_case"]]
+        out[name] = {"runs": runs, "worst_pes_3sigma_pct": {"min": min(worst, default=None), "max": max(worst, default=None),
+                                                           "mean": float(np.mean(worst)) if worst else None},
+                     "worst_rpe_pp_pct": {"min": min(rpe, default=None), "max": max(rpe, default=None)}}
+    timings["seed_sweep"] = time.perf_counter() - t
+    return out
 

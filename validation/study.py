@@ -16,7 +16,7 @@ from validation.engine import SimulationResult, simulate
 from validation.metrics import PesMetrics, case_metrics, worst_case
 from validation.stability import CaseStability, StabilityCache, stability_sweep
 
-__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra"]
+__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep"]
 
 
 @dataclass(frozen=True)
@@ -142,3 +142,32 @@ def nominal_plants(cases: tuple[PlantCase, ...], dt: float):
 
 def make_disturbances(spec, dt: float, period: int) -> Disturbances:
     return generate(disturbance_model(spec), dt, spec.revolutions * period, period=period)
+
+
+def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed: int, dt: float, period: int) -> dict:
+    """One disturbance realisation on the given (stable) cases: nominal and worst metrics."""
+    from dataclasses import replace
+
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        dist = generate(replace(disturbance_model(spec), seed=seed), dt, spec.revolutions * period, period=period)
+        sim = simulate(design, list(cases), dist, period=period, stroke_limit_track=spec.stroke_limit_track,
+                       saturate=spec.saturate, record=0, chunks=1)
+    ms = [m for m, div in zip(case_metrics(sim), sim.diverged) if not div]
+    return {"seed": seed, "nominal": ms[0].as_dict() if ms and not sim.diverged[0] else None,
+            "worst_case": worst_case(ms).as_dict() if ms else None, "diverged": int(np.sum(sim.diverged))}
+
+
+def seed_sweep(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[PlantCase, ...], spec, dt: float,
+               period: int, *, jobs: int = 1) -> list[dict]:
+    """The candidate on further disturbance seeds (``validation.extra_seeds``), on the
+    cases it is stable on; one joblib task per seed, so a Dask executor spreads them."""
+    from joblib import Parallel, delayed
+
+    stable = tuple(c for c, s in zip(cases, ev.stability) if s.stable)
+    if not stable or not spec.extra_seeds:
+        return []
+    tasks = [delayed(_seed_job)(design, stable, spec, s, dt, period) for s in spec.extra_seeds]
+    return list(Parallel(n_jobs=min(jobs, len(tasks)))(tasks)) if jobs > 1 and len(tasks) > 1 else [
+        t[0](*t[1], **t[2]) for t in tasks]
