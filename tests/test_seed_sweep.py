@@ -30,6 +30,8 @@ def test_extra_seeds_are_simulated_and_reported(tmp_path):
     cand = next(c for c in r["candidates"] if c["name"] == "dual_stage_rdob")
     # the problem's own seed is the headline; the other seeds are other realisations
     assert sweep["runs"][0]["worst_case"] == cand["worst_case"]
+    assert all(x["nominal"] is not None for x in sweep["runs"])  # the nominal plant is stable and listed first
+    assert all(x["nominal"]["pes_3sigma_pct"] <= x["worst_case"]["pes_3sigma_pct"] for x in sweep["runs"])
     values = [x["worst_case"]["pes_3sigma_pct"] for x in sweep["runs"]]
     assert len(set(values)) == 3
     assert sweep["worst_pes_3sigma_pct"]["min"] == min(values) and sweep["worst_pes_3sigma_pct"]["max"] == max(values)

@@ -144,8 +144,10 @@ def make_disturbances(spec, dt: float, period: int) -> Disturbances:
     return generate(disturbance_model(spec), dt, spec.revolutions * period, period=period)
 
 
-def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed: int, dt: float, period: int) -> dict:
-    """One disturbance realisation on the given (stable) cases: nominal and worst metrics."""
+def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed: int, dt: float, period: int,
+              nominal_first: bool) -> dict:
+    """One disturbance realisation on the given (stable) cases: worst metrics, and the
+    nominal ones when ``cases[0]`` is the nominal plant."""
     from dataclasses import replace
 
     from threadpoolctl import threadpool_limits
@@ -155,7 +157,8 @@ def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed:
         sim = simulate(design, list(cases), dist, period=period, stroke_limit_track=spec.stroke_limit_track,
                        saturate=spec.saturate, record=0, chunks=1)
     ms = [m for m, div in zip(case_metrics(sim), sim.diverged) if not div]
-    return {"seed": seed, "nominal": ms[0].as_dict() if ms and not sim.diverged[0] else None,
+    nominal = nominal_first and not sim.diverged[0]
+    return {"seed": seed, "nominal": case_metrics(sim)[0].as_dict() if nominal else None,
             "worst_case": worst_case(ms).as_dict() if ms else None, "diverged": int(np.sum(sim.diverged))}
 
 
@@ -168,6 +171,7 @@ def seed_sweep(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[Pl
     stable = tuple(c for c, s in zip(cases, ev.stability) if s.stable)
     if not stable or not spec.extra_seeds:
         return []
-    tasks = [delayed(_seed_job)(design, stable, spec, s, dt, period) for s in spec.extra_seeds]
+    nominal_first = bool(ev.stability[0].stable)
+    tasks = [delayed(_seed_job)(design, stable, spec, s, dt, period, nominal_first) for s in spec.extra_seeds]
     return list(Parallel(n_jobs=min(jobs, len(tasks)))(tasks)) if jobs > 1 and len(tasks) > 1 else [
         t[0](*t[1], **t[2]) for t in tasks]
