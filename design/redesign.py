@@ -17,7 +17,7 @@ from design.filters import ZeroPhaseFilter
 from design.lti import freqresp
 from design.rdob import DisturbanceObserver
 
-__all__ = ["LoopResponses", "loop_responses", "rdob_problem", "with_numerator", "harmonic_grid"]
+__all__ = ["LoopResponses", "rdob_problem", "with_numerator", "harmonic_grid"]
 
 
 def harmonic_grid(dt: float, period: int, *, n_log: int = 1200, per_harmonic: int = 9, halfwidth_hz: float = 6.0) -> np.ndarray:
@@ -80,9 +80,6 @@ class LoopResponses:
         cm = self.cm if cm is None else cm
         return -self.pm * cm * self.sensitivity(cv, cm)
 
-
-def loop_responses(design, pv, pm, f) -> LoopResponses:
-    return LoopResponses(design, pv, pm, f)
 
 
 def _g(dob: DisturbanceObserver, f: np.ndarray, dt: float) -> np.ndarray:

@@ -24,7 +24,7 @@ from design.redesign import LoopResponses, harmonic_grid, rdob_problem, with_num
 from dualservo.build import Built
 from dualservo.problem import ProblemError
 from dualservo.progress import steps as progress_steps
-from dualservo.studies import _margins, candidate_constraints, result_candidate, sweep_seeds
+from dualservo.studies import _margins, candidate_constraints, result_candidate, summary_rows, sweep_seeds
 from validation.bounds import nrro_h2_limit
 from validation.disturbances import DisturbanceModel, nss_rro_sequence
 from validation.spectral import flutter_psd, variance_grid
@@ -124,14 +124,15 @@ def prepare(built: Built) -> Prepared:
 
 
 def loop_problem(built: Built, prep: Prepared, design: DualStageDesign, loop: str,
-                 reference: DualStageDesign | None = None) -> RdobDesignProblem:
+                 reference: DualStageDesign | None = None, *, robust: bool = True) -> RdobDesignProblem:
     """The convex problem of ``loop``'s numerator with the rest of ``design`` fixed,
-    its waterbed and low-band limits measured against ``reference`` (the baseline)."""
+    its waterbed and low-band limits measured against ``reference`` (the baseline);
+    ``robust`` False skips choosing the robust objective's plants (not needed to check)."""
     r = built.problem.redesign
     nominal = LoopResponses(design, prep.pv, prep.pm if design.dual_stage else None, prep.f)
     plants = [nominal.for_plant(pv, pm if design.dual_stage else None) for pv, pm in prep.plants]
     chosen = None
-    if r.objective == "pes_variance_worst":
+    if robust and r.objective == "pes_variance_worst":
         # The plants with the largest predicted NRRO variance under the reference design.
         ref = reference or design
         ref_nom = LoopResponses(ref, prep.pv, prep.pm if ref.dual_stage else None, prep.f)
@@ -327,7 +328,7 @@ def frequency_checks(built: Built, prep: Prepared, design: DualStageDesign, base
         dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
         if dob is None:
             continue
-        pb = loop_problem(built, prep, design, loop)
+        pb = loop_problem(built, prep, design, loop, robust=False)
         h = np.abs(dob.q_filter.h_response(pb.f_hz, dt))
         mm = max(mm, float(prep.gamma_for(loop) * np.max(h / pb.h_bound)))
     out["mismatch_bound"] = mm
@@ -438,12 +439,7 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         spectrum_max_hz=p.validation.spectrum_max_hz, figure_set="all", timings=timings,
         stroke_limit_track=p.validation.stroke_limit_track, extra_sections=sections,
     )
-    summary = []
-    for c in candidates:
-        w = c["worst_case"]
-        summary.append({"candidate": c["name"], "pes_3sigma_pct": w["pes_3sigma_pct"], "rpe_pp_pct": w["rpe_pp_pct"],
-                        "pzt_stroke_peak_pct": w["pzt_stroke_peak_pct"],
-                        "constraints_held": all(x["satisfied"] for x in c["constraints"])})
+    summary = summary_rows(candidates)
     result = {"candidates": candidates, "plants": len(built.cases), "bounds": {"nrpe_3sigma_pct": h2.three_sigma_pct},
               "redesign": record, "samples_simulated": sum(ev.samples for ev in evals.values())}
     sweep = sweep_seeds(built, evals, jobs=jobs, timings=timings)

@@ -13,7 +13,7 @@ from dualservo.progress import steps
 from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep
 from validation.study_report import render_validation_report
 
-__all__ = ["run_study", "candidate_constraints", "result_candidate"]
+__all__ = ["run_study", "candidate_constraints", "result_candidate", "summary_rows", "sweep_seeds"]
 
 
 def candidate_constraints(built: Built, ev: CandidateEvaluation, extra: dict[str, float] | None = None) -> list[dict]:
@@ -103,18 +103,20 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
         spectrum_max_hz=spec.spectrum_max_hz, figure_set=figure_set, timings=timings,
         stroke_limit_track=spec.stroke_limit_track,
     )
-    summary = []
-    for c in candidates:
-        w = c["worst_case"]
-        summary.append({"candidate": c["name"], "pes_3sigma_pct": w["pes_3sigma_pct"], "rpe_pp_pct": w["rpe_pp_pct"],
-                        "pzt_stroke_peak_pct": w["pzt_stroke_peak_pct"],
-                        "constraints_held": all(x["satisfied"] for x in c["constraints"])})
+    summary = summary_rows(candidates)
     result = {"candidates": candidates, "plants": len(built.cases),
               "samples_simulated": sum(ev.samples for ev in evals.values())}
     sweep = sweep_seeds(built, evals, jobs=jobs, timings=timings)
     if sweep:
         result["seed_sweep"] = sweep
     return result, html_text, summary
+
+
+def summary_rows(candidates: list[dict]) -> list[dict]:
+    """The CLI's summary table rows: each candidate's worst case and whether its constraints hold."""
+    return [{"candidate": c["name"], "pes_3sigma_pct": c["worst_case"]["pes_3sigma_pct"],
+             "rpe_pp_pct": c["worst_case"]["rpe_pp_pct"], "pzt_stroke_peak_pct": c["worst_case"]["pzt_stroke_peak_pct"],
+             "constraints_held": all(x["satisfied"] for x in c["constraints"])} for c in candidates]
 
 
 def sweep_seeds(built: Built, evals: dict[str, CandidateEvaluation], *, jobs: int, timings: dict) -> dict:
