@@ -15,7 +15,7 @@ import numpy as np
 
 from design.filters import NotchSpec, notch_bank
 from design.lqg_ltr import LtrDesign
-from design.lti import freqresp, gain, series
+from design.lti import close_plant, freqresp, gain, series
 from design.margins import Margins, margin_grid, margins
 from design.rdob import DisturbanceObserver
 
@@ -164,43 +164,67 @@ class DualStageDesign:
         mv = margins(lv, dt=self.dt, grid_hz=grid)
         return mv, (None if lm is None else margins(lm, dt=self.dt, grid_hz=grid))
 
-    def closed_loop(
-        self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
-    ) -> control.StateSpace:
-        """The linear closed loop (saturation left out), CONTRACT's ``closed_loops.npz``.
+    def controller_side(self) -> control.StateSpace:
+        """Everything of the closed loop but the plants, built once.
 
-        Every block is named: python-control's automatic names (``sys[k]``) come from a
-        per-process counter and collide between systems made in different processes.
-
-        Inputs: force disturbance at the VCM input [A], output disturbance [track],
-        sensor noise [track]. Outputs: PES [track], PZT displacement [track], VCM input
-        [A], PZT input [V] (the last rows zero for single stage).
+        Inputs: ``y_v`` [track], ``y_m`` [track] (dual stage only), then the closed
+        loop's inputs. Outputs: ``u_v + d_f`` [A], ``u_m`` [V] (dual stage only), then
+        ``pes`` [track] and ``u_v`` [A]. Every block is named:
+        python-control's automatic names (``sys[k]``) come from a per-process counter
+        and collide between systems made in different processes.
         """
+        if "controller_side" in self._cache:
+            return self._cache["controller_side"]
         dt = self.dt
-        pv = control.ss(vcm_plant, inputs="uv_tot", outputs="yv", name="Pv")
         cv = control.ss(self.vcm_controller(), inputs="ev", outputs="uv", name="Cv")
-        blocks = [pv, cv]
         sum_u = control.summing_junction(["uv", "df"], "uv_tot", dt=dt, name="sum_u")
         if self.dual_stage:
-            pm = control.ss(pzt_plant, inputs="um", outputs="ym", name="Pm")
             cm = control.ss(self.pzt_controller(), inputs="e", outputs="um", name="Cm")
             ph = control.ss(self.pm_hat, inputs="um", outputs="ym_hat", name="Pm_hat")
             sum_y = control.summing_junction(["yv", "ym", "do", "n"], "pes", dt=dt, name="sum_y")
             sum_ev = control.summing_junction(["-pes", "ym_hat"], "ev", dt=dt, name="sum_ev")
             neg = control.summing_junction(["-pes"], "e", dt=dt, name="neg")
-            blocks += [pm, cm, ph, sum_y, sum_ev, neg, sum_u]
-            outputs = ["pes", "ym", "uv", "um"]
+            blocks = [cv, cm, ph, sum_y, sum_ev, neg, sum_u]
+            inputs, outputs = ["yv", "ym", "df", "do", "n"], ["uv_tot", "um", "pes", "uv"]
         else:
             sum_y = control.summing_junction(["yv", "do", "n"], "pes", dt=dt, name="sum_y")
             sum_ev = control.summing_junction(["-pes"], "ev", dt=dt, name="sum_ev")
-            blocks += [sum_y, sum_ev, sum_u]
-            outputs = ["pes", "uv"]
-        cl = control.interconnect(blocks, inputs=["df", "do", "n"], outputs=outputs, check_unused=False)
-        A, B, C, D = (np.asarray(m, float) for m in (cl.A, cl.B, cl.C, cl.D))
-        if not self.dual_stage:
-            # rows: pes, (pzt displacement = 0), uv, (pzt input = 0)
-            z = np.zeros((1, A.shape[0]))
-            zd = np.zeros((1, 3))
-            C = np.vstack([C[0:1], z, C[1:2], z])
-            D = np.vstack([D[0:1], zd, D[1:2], zd])
-        return control.ss(A, B, C, D, dt)
+            blocks = [cv, sum_y, sum_ev, sum_u]
+            inputs, outputs = ["yv", "df", "do", "n"], ["uv_tot", "pes", "uv"]
+        k = control.interconnect(blocks, inputs=inputs, outputs=outputs, check_unused=False)
+        self._cache["controller_side"] = k
+        return k
+
+    def closed_loop(
+        self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
+    ) -> control.StateSpace:
+        """The linear closed loop (saturation left out), CONTRACT's ``closed_loops.npz``.
+
+        The plants (strictly proper) closed around :meth:`controller_side` by
+        :func:`design.lti.close_plant`; states ``(x_v, x_m, x_controllers)``.
+
+        Inputs: force disturbance at the VCM input [A], output disturbance [track],
+        sensor noise [track]. Outputs: PES [track], PZT displacement [track], VCM input
+        [A], PZT input [V] (the last rows zero for single stage).
+        """
+        k = self.controller_side()
+        if self.dual_stage:
+            if pzt_plant is None:
+                raise ValueError("a dual-stage closed loop needs a PZT plant")
+            plant = control.append(control.ss(vcm_plant), control.ss(pzt_plant))
+        else:
+            plant = control.ss(vcm_plant)
+        A, B, C, D = close_plant(k, plant)  # rows: u_v + d_f, (u_m), pes, u_v
+        if self.dual_stage:
+            # pes, the PZT displacement (the PZT plant's output), u_v, u_m
+            nv = vcm_plant.nstates
+            ym = np.zeros((1, A.shape[0]))
+            ym[0, nv : nv + pzt_plant.nstates] = np.asarray(pzt_plant.C, float)[0]
+            C = np.vstack([C[2:3], ym, C[3:4], C[1:2]])
+            D = np.vstack([D[2:3], np.zeros((1, 3)), D[3:4], D[1:2]])
+        else:
+            # pes, (pzt displacement = 0), u_v, (pzt input = 0)
+            z, zd = np.zeros((1, A.shape[0])), np.zeros((1, 3))
+            C = np.vstack([C[1:2], z, C[2:3], z])
+            D = np.vstack([D[1:2], zd, D[2:3], zd])
+        return control.ss(A, B, C, D, self.dt)

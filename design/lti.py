@@ -20,6 +20,7 @@ __all__ = [
     "pure_delay",
     "gain",
     "series",
+    "close_plant",
     "dc_gain",
     "spectral_radius",
 ]
@@ -98,6 +99,38 @@ def series(*systems: control.StateSpace) -> control.StateSpace:
     for s in systems[1:]:
         out = control.series(out, s)
     return out
+
+
+def close_plant(ctrl: control.StateSpace, plant: control.StateSpace) -> tuple[np.ndarray, ...]:
+    """Close ``plant`` (strictly proper) around the controller side ``ctrl``.
+
+    ``ctrl`` has inputs ``(y, w)`` and outputs ``(u, z)``, the plant's ``n_y`` outputs
+    and ``n_u`` inputs first. With ``D_p = 0`` there is no algebraic loop and the
+    lower LFT is, in the states ``(x_p, x_k)``::
+
+        x_p+ = (A_p + B_p D_uy C_p) x_p + B_p C_u x_k + B_p D_uw w
+        x_k+ = B_y C_p x_p + A_k x_k + B_w w
+        u    = D_uy C_p x_p + C_u x_k + D_uw w
+        z    = D_zy C_p x_p + C_z x_k + D_zw w
+
+    Returns ``(A, B, C, D)`` from ``w`` to all of ``ctrl``'s outputs ``(u, z)``. For the many plant cases of one
+    controller: python-control's ``interconnect`` forms a linear loop by evaluating it
+    state by state, which costs as much as the closed loop's eigenvalues.
+    """
+    Ap, Bp, Cp, Dp = (np.asarray(m, float) for m in (plant.A, plant.B, plant.C, plant.D))
+    if np.any(Dp != 0):
+        raise ValueError("close_plant needs a strictly proper plant (D = 0): the loop would be algebraic")
+    ny, nu = Cp.shape[0], Bp.shape[1]
+    Ak, Bk, Ck, Dk = (np.asarray(m, float) for m in (ctrl.A, ctrl.B, ctrl.C, ctrl.D))
+    Ak = Ak.reshape(ctrl.nstates, ctrl.nstates)
+    Bk, Ck = Bk.reshape(ctrl.nstates, -1), Ck.reshape(-1, ctrl.nstates)
+    By, Bw = Bk[:, :ny], Bk[:, ny:]
+    Cu, Cz = Ck[:nu], Ck[nu:]
+    Duy, Duw, Dzy, Dzw = Dk[:nu, :ny], Dk[:nu, ny:], Dk[nu:, :ny], Dk[nu:, ny:]
+    A = np.block([[Ap + Bp @ Duy @ Cp, Bp @ Cu], [By @ Cp, Ak]])
+    B = np.vstack([Bp @ Duw, Bw])
+    C = np.block([[Duy @ Cp, Cu], [Dzy @ Cp, Cz]])
+    return A, B, C, np.vstack([Duw, Dzw])
 
 
 def dc_gain(sys: control.StateSpace) -> float:

@@ -25,10 +25,10 @@ def _problems(paths: list[str]) -> list[Path]:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from dualservo.pipeline import run_problem, write_index
-    from validation.stability import StabilityCache
+    from validation.cache import RunCache
 
     out = Path(args.out)
-    cache = StabilityCache()
+    cache = RunCache()
     status = 0
     rows = []
     paths = _problems(args.problems)

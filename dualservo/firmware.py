@@ -26,6 +26,7 @@ firmware's scaling and are not.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import re
 import textwrap
@@ -44,6 +45,8 @@ from design.margins import margin_grid, margins
 from design.plants import discretize
 from design.rdob import equivalent_controller_response
 from dualservo.build import Built
+from dualservo.io import json_bytes
+from validation.stability import design_digest
 
 __all__ = [
     "FirmwareError",
@@ -1072,6 +1075,18 @@ class _Grid:
     def worst_peak_db(self, c: dict[str, np.ndarray]) -> float:
         """``max 20 log10 |S|`` over the plant set (CONTRACT ``peak_sensitivity_db``)."""
         return max(float(np.max(_db(_sensitivity(c, pv, pm, self.f)))) for pv, pm in self.cases)
+
+
+def quantisation_key(built: Built, filters_doc: dict, *, with_margins: bool = True) -> tuple:
+    """A :class:`validation.cache.RunCache` key naming everything
+    :func:`quantisation_effects` reads: the filters, the designs, the plants, the limits."""
+    filters = hashlib.sha1(json_bytes(filters_doc)).hexdigest()
+    return (
+        "quantisation", filters, tuple(design_digest(d) for d in built.candidates.values()), built.dt,
+        built.problem.timing.sectors, tuple(sorted((c.name, c.limit) for c in built.problem.constraints)),
+        built.baseline_name, built.vcm_plant, built.pzt_plant, tuple((c.vcm, c.pzt) for c in built.cases),
+        with_margins,
+    )
 
 
 def quantisation_effects(built: Built, filters_doc: dict, *, with_margins: bool = True) -> dict:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from dualservo.build import Built, build
 from dualservo.export import closed_loop_arrays, filters_document
-from dualservo.firmware import c_header, mat_bytes, quantisation_effects
+from dualservo.firmware import c_header, mat_bytes, quantisation_effects, quantisation_key
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import Problem, ProblemError, load_problem, parse_problem
 from validation.report import plotly_js_path
@@ -139,7 +139,11 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     filters = filters_document(built, extra_filters)
     if quantisation:
         t = time.perf_counter()
-        result["quantisation"] = quantisation_effects(built, filters)
+        if cache is None:
+            result["quantisation"] = quantisation_effects(built, filters)
+        else:
+            result["quantisation"] = cache.get_or_compute(
+                quantisation_key(built, filters), lambda: quantisation_effects(built, filters))
         timings["quantisation"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])

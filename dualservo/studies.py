@@ -10,6 +10,8 @@ import numpy as np
 from design.plants import discretize
 from dualservo.build import Built
 from dualservo.progress import steps
+from validation.cache import RunCache
+from validation.stability import design_digest
 from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep
 from validation.study_report import render_validation_report
 
@@ -60,13 +62,18 @@ def result_candidate(name: str, role: str, ev: CandidateEvaluation, margins: dic
     }
 
 
-def _margins(built: Built) -> dict[str, dict]:
+def _margins(built: Built, cache: RunCache | None = None) -> dict[str, dict]:
+    """Each candidate's loop margins on the nominal full-order plant."""
     pv = discretize(built.vcm_plant, built.dt)
     pm = discretize(built.pzt_plant, built.dt) if built.pzt_plant is not None else None
     out = {}
     for name, d in built.candidates.items():
-        mv, mm = d.margins(pv, pm if d.dual_stage else None)
-        out[name] = {"vcm": mv.as_dict(), **({"pzt": mm.as_dict()} if mm is not None else {})}
+        def compute(d=d):
+            mv, mm = d.margins(pv, pm if d.dual_stage else None)
+            return {"vcm": mv.as_dict(), **({"pzt": mm.as_dict()} if mm is not None else {})}
+
+        key = ("margins", design_digest(d), built.vcm_plant, built.pzt_plant if d.dual_stage else None, built.dt)
+        out[name] = compute() if cache is None else cache.get_or_compute(key, compute)
     return out
 
 
@@ -80,7 +87,7 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
     period = p.timing.sectors
     dist = make_disturbances(spec, built.dt, period)
     t0 = time.perf_counter()
-    margins = _margins(built)
+    margins = _margins(built, cache)
     timings["design"] = time.perf_counter() - t0
     evals: dict[str, CandidateEvaluation] = {}
     t = time.perf_counter()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from dualservo.pipeline import run_problem
 from tests.regression_config import REFERENCE_DIR, REVOLUTIONS, ROOT, problem_paths, reduced_problem, summarise
-from validation.stability import StabilityCache
+from validation.cache import RunCache
 
 
 def main() -> None:
@@ -26,7 +26,7 @@ def main() -> None:
     dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     if dirty:
         commit += " plus uncommitted changes (the tree of the commit that records this file)"
-    cache = StabilityCache()
+    cache = RunCache()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for path in problem_paths():

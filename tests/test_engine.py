@@ -2,6 +2,7 @@
 on the exported closed loop, and the NRPE computed spectrally from its frequency
 response and the disturbance spectra."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import control
@@ -67,10 +68,66 @@ def test_unstable_case_is_reported_not_simulated(built):
 
     d = built.candidates["dual_stage_rdob"]
     dist = generate(DisturbanceModel(seed=1), built.dt, 220 * 6)
-    from dataclasses import replace
-
     wild = replace(built.cases[0], label="wild", vcm=replace(built.cases[0].vcm, loop_gain=50.0))
     ev = evaluate_candidate("x", d, (built.cases[0], wild), dist, period=220, stroke_limit_track=0.197, saturate=True)
     assert ev.unstable_cases == ["wild"]
     assert set(ev.metrics) == {built.cases[0].label}
     assert all(np.isfinite(v) for v in ev.metrics[built.cases[0].label].as_dict().values())
+
+
+def _interconnect_closed_loop(d, pv, pm):
+    """The closed loop formed by python-control alone, every block (plants included)
+    named; states in block order (P_v, C_v, P_m, C_m, P_m_hat)."""
+    dt = d.dt
+    blocks = [
+        control.ss(pv, inputs="uv_tot", outputs="yv", name="Pv"),
+        control.ss(d.vcm_controller(), inputs="ev", outputs="uv", name="Cv"),
+        control.ss(pm, inputs="um", outputs="ym", name="Pm"),
+        control.ss(d.pzt_controller(), inputs="e", outputs="um", name="Cm"),
+        control.ss(d.pm_hat, inputs="um", outputs="ym_hat", name="Ph"),
+        control.summing_junction(["uv", "df"], "uv_tot", dt=dt, name="su"),
+        control.summing_junction(["yv", "ym", "do", "n"], "pes", dt=dt, name="sy"),
+        control.summing_junction(["-pes", "ym_hat"], "ev", dt=dt, name="sev"),
+        control.summing_junction(["-pes"], "e", dt=dt, name="neg"),
+    ]
+    return control.interconnect(blocks, inputs=["df", "do", "n"], outputs=["pes", "ym", "uv", "um"],
+                                check_unused=False)
+
+
+def test_closed_loop_matches_interconnect(built):
+    """The plants closed around the cached controller side (design.lti.close_plant)
+    give python-control's whole-loop interconnect, state for state."""
+    d = built.candidates["dual_stage_rdob"]
+    case = built.cases[-1]
+    pv, pm = discretize(case.vcm, built.dt), discretize(case.pzt, built.dt)
+    cl = d.closed_loop(pv, pm)
+    ref = _interconnect_closed_loop(d, pv, pm)
+    nv, nm, ncv = pv.nstates, pm.nstates, d.vcm_controller().nstates
+    ncm = d.pzt_controller().nstates
+    blocks = np.cumsum([0, nv, ncv, nm, ncm, d.pm_hat.nstates])
+    # ours: (P_v, P_m, C_v, C_m, P_m_hat); reference: (P_v, C_v, P_m, C_m, P_m_hat)
+    order = np.concatenate([np.arange(blocks[i], blocks[i + 1]) for i in (0, 2, 1, 3, 4)])
+    A_ref = np.asarray(ref.A)[np.ix_(order, order)]
+    for name, ours, theirs in (("A", cl.A, A_ref), ("B", cl.B, np.asarray(ref.B)[order]),
+                               ("C", cl.C, np.asarray(ref.C)[:, order]), ("D", cl.D, ref.D)):
+        ours, theirs = np.asarray(ours), np.asarray(theirs)
+        err = np.max(np.abs(ours - theirs)) / max(np.max(np.abs(theirs)), 1e-300)
+        # interconnect linearises the loop numerically, state by state
+        assert err < 1e-9, f"{name}: close_plant differs from interconnect by {err:.2e} (relative)"
+
+
+def test_lane_padding_leaves_each_case_alone(built):
+    """Chunks are padded with copies of the last case to whole vector lanes; every real
+    case comes out as it does when simulated on its own."""
+    d = built.candidates["dual_stage_rdob"]
+    c0 = built.cases[0]
+    cases = [replace(c0, label=f"gain {g}", vcm=replace(c0.vcm, loop_gain=g), pzt=replace(c0.pzt, loop_gain=g))
+             for g in (1.0, 1.05, 0.95, 1.1, 0.9)]
+    dist = generate(DisturbanceModel(seed=5), built.dt, 220 * 4)
+    together = simulate(d, cases, dist, period=220, chunks=2, record=0)
+    assert together.stats.shape[1] == len(cases) and together.labels == tuple(c.label for c in cases)
+    for i, case in enumerate(cases):
+        alone = simulate(d, [case], dist, period=220, chunks=1, record=0)
+        np.testing.assert_allclose(together.stats[:, i], alone.stats[:, 0], rtol=1e-12, atol=0,
+                                   err_msg=f"case {case.label}")
+        np.testing.assert_allclose(together.sector_sq[:, i], alone.sector_sq[:, 0], rtol=1e-12, atol=0)

@@ -10,9 +10,9 @@ import pytest
 
 from dualservo.pipeline import run_problem
 from tests.regression_config import FIGURES, REFERENCE_DIR, RTOL, problem_paths, reduced_problem, summarise
-from validation.stability import StabilityCache
+from validation.cache import RunCache
 
-CACHE = StabilityCache()
+CACHE = RunCache()
 
 
 @pytest.mark.parametrize("path", problem_paths(), ids=lambda p: p.stem)

@@ -57,15 +57,20 @@ def _plant_out(C, x, out, nc):
 
 
 @njit(cache=True, fastmath={"contract"})
-def _plant_update(A, B, x, u, tmp, nc):
-    """x <- A x + B u with per-case A[i, j, c], B[i, c]."""
-    n = A.shape[0]
+def _plant_update(ptr, cols, A, B, x, u, tmp, nc):
+    """x <- A x + B u with per-case matrices; A in compressed rows over the cases'
+    common pattern: row i holds A[ptr[i]:ptr[i + 1], c] at columns cols[ptr[i]:ptr[i + 1]].
+
+    The benchmark's plants are modal (2 x 2 blocks): 23 of the VCM's 144 entries.
+    """
+    n = B.shape[0]
     for i in range(n):
         for c in range(nc):
             tmp[i, c] = B[i, c] * u[c]
-        for j in range(n):
+        for p in range(ptr[i], ptr[i + 1]):
+            j = cols[p]
             for c in range(nc):
-                tmp[i, c] += A[i, j, c] * x[j, c]
+                tmp[i, c] += A[p, c] * x[j, c]
     for i in range(n):
         for c in range(nc):
             x[i, c] = tmp[i, c]
@@ -84,13 +89,25 @@ def _iir(k, x_hist, y_hist, num, den, delay, nc, out):
     # one modulo per call, then a wrap by comparison: a division per tap costs about
     # as much as the tap's multiply-adds over all cases
     jj = (k - delay) % Lx
-    for j in range(num.shape[0]):
+    nt = num.shape[0]
+    j = 0
+    # Four taps a pass: the same chain of multiply-adds in the same order as one tap a
+    # pass, with a quarter of the loads and stores of out (the long zero-phase FIRs).
+    while j + 4 <= nt:
+        j1 = jj - 1 if jj >= 1 else jj - 1 + Lx
+        j2 = j1 - 1 if j1 >= 1 else j1 - 1 + Lx
+        j3 = j2 - 1 if j2 >= 1 else j2 - 1 + Lx
+        g0, g1, g2, g3 = num[j], num[j + 1], num[j + 2], num[j + 3]
+        for c in range(nc):
+            out[c] = out[c] + g0 * x_hist[jj, c] + g1 * x_hist[j1, c] + g2 * x_hist[j2, c] + g3 * x_hist[j3, c]
+        jj = j3 - 1 if j3 >= 1 else j3 - 1 + Lx
+        j += 4
+    while j < nt:
         g = num[j]
         for c in range(nc):
             out[c] += g * x_hist[jj, c]
-        jj -= 1
-        if jj < 0:
-            jj += Lx
+        jj = jj - 1 if jj >= 1 else jj - 1 + Lx
+        j += 1
     ii = (k - 1) % Ly
     for i in range(1, den.shape[0]):
         g = den[i]
@@ -159,17 +176,17 @@ def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh,
 @njit(cache=True, fastmath={"contract"})
 def _run_chunk(
     d_force, d_out, d_noise,
-    Av, Bv, Cv, Am, Bm, Cm, has_pzt,
+    pv_ptr, pv_cols, Av, Bv, Cv, pm_ptr, pm_cols, Am, Bm, Cm, has_pzt,
     Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
     v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
     m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
     u_lim, k0, n_sec, saturate,
     sec_sum, sec_sq, stats, rec_on, rec_pes, rec_ym, rec_uv, rec_um,
 ):
-    nc = Av.shape[2]
+    nc = Av.shape[1]
     n = d_force.shape[0]
-    xv = np.zeros((Av.shape[0], nc)); tv = np.zeros_like(xv)
-    xm = np.zeros((Am.shape[0], nc)); tm = np.zeros_like(xm)
+    xv = np.zeros((Bv.shape[0], nc)); tv = np.zeros_like(xv)
+    xm = np.zeros((Bm.shape[0], nc)); tm = np.zeros_like(xm)
     xcv = np.zeros((Acv.shape[0], nc)); tcv = np.zeros_like(xcv)
     xcm = np.zeros((Acm.shape[0], nc)); tcm = np.zeros_like(xcm)
     xph = np.zeros((Aph.shape[0], nc)); tph = np.zeros_like(xph)
@@ -234,9 +251,9 @@ def _run_chunk(
         for c in range(nc):
             uvh[iu, c] = uv[c]
             uv_tot[c] = uv[c] + d_force[k]
-        _plant_update(Av, Bv, xv, uv_tot, tv, nc)
+        _plant_update(pv_ptr, pv_cols, Av, Bv, xv, uv_tot, tv, nc)
         if has_pzt:
-            _plant_update(Am, Bm, xm, um, tm, nc)
+            _plant_update(pm_ptr, pm_cols, Am, Bm, xm, um, tm, nc)
         if rec_on:
             for c in range(rec_pes.shape[0]):
                 rec_pes[c, k] = -e[c]
@@ -267,7 +284,7 @@ def _run_chunk(
 def simulate_chunks(
     n_chunks, bounds,
     d_force, d_out, d_noise,
-    Av, Bv, Cv, Am, Bm, Cm, has_pzt,
+    pv_ptr, pv_cols, Av, Bv, Cv, pm_ptr, pm_cols, Am, Bm, Cm, has_pzt,
     Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
     v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
     m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
@@ -284,8 +301,10 @@ def simulate_chunks(
         rec_on = ch == 0 and n_rec > 0
         _run_chunk(
             d_force, d_out, d_noise,
-            np.ascontiguousarray(Av[:, :, a:b]), np.ascontiguousarray(Bv[:, a:b]), np.ascontiguousarray(Cv[:, a:b]),
-            np.ascontiguousarray(Am[:, :, a:b]), np.ascontiguousarray(Bm[:, a:b]), np.ascontiguousarray(Cm[:, a:b]),
+            pv_ptr, pv_cols,
+            np.ascontiguousarray(Av[:, a:b]), np.ascontiguousarray(Bv[:, a:b]), np.ascontiguousarray(Cv[:, a:b]),
+            pm_ptr, pm_cols,
+            np.ascontiguousarray(Am[:, a:b]), np.ascontiguousarray(Bm[:, a:b]), np.ascontiguousarray(Cm[:, a:b]),
             has_pzt,
             Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
             v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,

@@ -22,6 +22,8 @@ from validation.disturbances import Disturbances
 
 __all__ = ["SimulationResult", "simulate", "skip_samples"]
 
+LANES = 4  # cases a chunk is padded to a multiple of (one AVX2 vector of doubles)
+
 
 @dataclass(frozen=True)
 class SimulationResult:
@@ -56,7 +58,9 @@ def _siso(sys: control.StateSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return A, B, C, D
 
 
-def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, ...]:
+    """Per-case plant matrices, case index last; ``A`` in compressed rows over the
+    union of the cases' sparsity patterns: ``(ptr, cols, A_nz, B, C)``."""
     n = plants[0].nstates
     if any(p.nstates != n for p in plants):
         raise ValueError("every plant of a set must have the same state dimension")
@@ -64,9 +68,12 @@ def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np
         if np.any(np.asarray(p.D) != 0):
             raise ValueError("the simulator needs strictly proper discrete plants (D = 0)")
     A = np.stack([np.asarray(p.A, float) for p in plants], axis=-1)
+    rows, cols = np.nonzero(np.any(A != 0, axis=-1))  # row-major order
+    ptr = np.searchsorted(rows, np.arange(n + 1)).astype(np.int64)
     B = np.stack([np.asarray(p.B, float)[:, 0] for p in plants], axis=-1)
     C = np.stack([np.asarray(p.C, float)[0] for p in plants], axis=-1)
-    return np.ascontiguousarray(A), np.ascontiguousarray(B), np.ascontiguousarray(C)
+    return (ptr, cols.astype(np.int64), np.ascontiguousarray(A[rows, cols]), np.ascontiguousarray(B),
+            np.ascontiguousarray(C))
 
 
 def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> tuple:
@@ -107,18 +114,25 @@ def simulate(
         How many leading cases to record sample by sample (PES, PZT, inputs).
     """
     dt = dist.dt
-    pv = [discretize(c.vcm, dt) for c in cases]
-    Av, Bv, Cv = _stack(pv)
+    nc = len(cases)
+    chunks = max(1, min(chunks, -(-nc // LANES)))
+    per_chunk = LANES * -(-nc // (chunks * LANES))
+    # Padded with copies of the last case to whole vector lanes per chunk: a partial
+    # vector runs as a scalar loop in every tap (28 cases a chunk take less time than 27).
+    run_cases = cases + [cases[-1]] * (per_chunk * chunks - nc)
+    pv = [discretize(c.vcm, dt) for c in run_cases]
+    vcm_plants = _stack(pv)
     has_pzt = design.dual_stage
     if has_pzt:
         if any(c.pzt is None for c in cases):
             raise ValueError("a dual-stage candidate needs a PZT plant in every case")
-        pm = [discretize(c.pzt, dt) for c in cases]
-        Am, Bm, Cm = _stack(pm)
+        pm = [discretize(c.pzt, dt) for c in run_cases]
+        pzt_plants = _stack(pm)
         dc = float(abs(replace(cases[0].pzt, loop_gain=1.0).response_s(np.array([1e-9]))[0]))
         u_lim = stroke_limit_track / dc if np.isfinite(stroke_limit_track) else np.inf
     else:
-        Am, Bm, Cm = np.zeros((1, 1, len(cases))), np.zeros((1, len(cases))), np.zeros((1, len(cases)))
+        zero = np.zeros((1, len(run_cases)))
+        pzt_plants = (np.zeros(2, np.int64), np.zeros(0, np.int64), np.zeros((0, len(run_cases))), zero, zero)
         u_lim = np.inf
     cv = _siso(design.bare_controller("vcm"))
     if has_pzt:
@@ -133,13 +147,11 @@ def simulate(
     k0 = skip_samples(dt)
     revs = (n - k0) // period
     n_keep_end = k0 + revs * period  # whole revolutions only
-    nc = len(cases)
-    chunks = max(1, min(chunks, nc))
-    bounds = np.linspace(0, nc, chunks + 1).round().astype(np.int64)
-    record = min(record, int(bounds[1]))
-    sec_sum = np.zeros((period, nc))
-    sec_sq = np.zeros((period, nc))
-    stats = np.zeros((10, nc))
+    bounds = per_chunk * np.arange(chunks + 1, dtype=np.int64)
+    record = min(record, nc, per_chunk)
+    sec_sum = np.zeros((period, len(run_cases)))
+    sec_sq = np.zeros_like(sec_sum)
+    stats = np.zeros((10, len(run_cases)))
     stats[0] = -np.inf
     stats[1] = np.inf
     rec = [np.zeros((max(record, 1), n_keep_end)) for _ in range(4)]
@@ -147,11 +159,12 @@ def simulate(
         chunks, bounds,
         np.ascontiguousarray(dist.force_A[:n_keep_end]), np.ascontiguousarray(dist.output_track[:n_keep_end]),
         np.ascontiguousarray(dist.noise_track[:n_keep_end]),
-        Av, Bv, Cv, Am, Bm, Cm, has_pzt,
+        *vcm_plants, *pzt_plants, has_pzt,
         *cv, *cm, *ph,
         *vargs, *margs,
         float(u_lim), k0, period, saturate, sec_sum, sec_sq, stats, record, *rec,
     )
     names = ("pes", "pzt", "uv", "um")
     recorded = {k: v[:record] for k, v in zip(names, rec)} if record else {}
-    return SimulationResult(tuple(c.label for c in cases), sec_sum, sec_sq, stats, revs, recorded, float(u_lim), dt)
+    return SimulationResult(tuple(c.label for c in cases), sec_sum[:, :nc], sec_sq[:, :nc], stats[:, :nc], revs,
+                            recorded, float(u_lim), dt)

@@ -17,8 +17,9 @@ from threadpoolctl import threadpool_limits
 
 from design.dualstage import DualStageDesign
 from design.plants import PlantCase, discretize
+from validation.cache import RunCache
 
-__all__ = ["CaseStability", "case_stability", "spectral_radius", "StabilityCache", "stability_sweep"]
+__all__ = ["CaseStability", "case_stability", "design_digest", "spectral_radius", "stability_sweep"]
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ def case_stability(design: DualStageDesign, case: PlantCase, dt: float) -> CaseS
         return CaseStability(case.label, float("inf"), 0, f"closed loop could not be formed: {exc}")
 
 
-def _fingerprint(design: DualStageDesign) -> str:
+def design_digest(design: DualStageDesign) -> str:
     """A digest of everything that sets the closed loop apart from the plant."""
     h = hashlib.sha1()
     systems = [design.vcm_controller()]
@@ -66,23 +67,6 @@ def _fingerprint(design: DualStageDesign) -> str:
         for m in (sys.A, sys.B, sys.C, sys.D):
             h.update(np.ascontiguousarray(np.asarray(m, float)).tobytes())
     return h.hexdigest()
-
-
-class StabilityCache:
-    """Spectral radii already computed in this run, by (design digest, plant case).
-
-    Problems that share candidates and plant sets (the two seed_cases problems) then
-    pay for the eigenvalues once.
-    """
-
-    def __init__(self) -> None:
-        self._store: dict[tuple, CaseStability] = {}
-
-    def get(self, key: tuple) -> CaseStability | None:
-        return self._store.get(key)
-
-    def put(self, key: tuple, value: CaseStability) -> None:
-        self._store[key] = value
 
 
 def _one(design: DualStageDesign, case: PlantCase, dt: float) -> CaseStability:
@@ -96,11 +80,11 @@ def stability_sweep(
     dt: float,
     *,
     jobs: int = 1,
-    cache: StabilityCache | None = None,
+    cache: RunCache | None = None,
 ) -> tuple[CaseStability, ...]:
     """Spectral radius on every case, in parallel processes with one BLAS thread each."""
-    digest = _fingerprint(design)
-    keys = [(digest, c.vcm, c.pzt if design.dual_stage else None, dt) for c in cases]
+    digest = design_digest(design)
+    keys = [("stability", digest, c.vcm, c.pzt if design.dual_stage else None, dt) for c in cases]
     out: list[CaseStability | None] = [cache.get(k) if cache is not None else None for k in keys]
     todo = [i for i, v in enumerate(out) if v is None]
     if todo:

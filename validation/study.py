@@ -11,10 +11,11 @@ import numpy as np
 
 from design.dualstage import DualStageDesign
 from design.plants import PlantCase, discretize
+from validation.cache import RunCache
 from validation.disturbances import NSS_FLUTTER, DisturbanceModel, Disturbances, FlutterMode, generate
 from validation.engine import SimulationResult, simulate
 from validation.metrics import PesMetrics, case_metrics, worst_case
-from validation.stability import CaseStability, StabilityCache, stability_sweep
+from validation.stability import CaseStability, stability_sweep
 
 __all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep"]
 
@@ -99,7 +100,7 @@ def evaluate_candidate(
     stroke_limit_track: float,
     saturate: bool,
     jobs: int = 1,
-    cache: StabilityCache | None = None,
+    cache: RunCache | None = None,
 ) -> CandidateEvaluation:
     """Stability on every case, then simulation of the stable ones."""
     dt = dist.dt

@@ -1,0 +1,34 @@
+"""The run cache: shared results are copies, and a key changes with what it names."""
+
+import copy
+
+from dualservo.export import filters_document
+from dualservo.firmware import quantisation_key
+from validation.cache import RunCache
+
+
+def test_values_are_copied_in_and_out():
+    cache = RunCache()
+    value = {"margins": [1.0, 2.0]}
+    cache.put("k", value)
+    value["margins"].append(3.0)
+    got = cache.get("k")
+    assert got == {"margins": [1.0, 2.0]}
+    got["margins"].clear()
+    assert cache.get("k") == {"margins": [1.0, 2.0]} and cache.hits == 2
+    assert cache.get("missing") is None
+    calls = []
+    assert cache.get_or_compute("new", lambda: calls.append(1) or 5) == 5
+    assert cache.get_or_compute("new", lambda: calls.append(1) or 6) == 5 and calls == [1]
+
+
+def test_quantisation_key_follows_the_filters(built):
+    doc = filters_document(built)
+    key = quantisation_key(built, doc)
+    assert key == quantisation_key(built, copy.deepcopy(doc))
+    other = copy.deepcopy(doc)
+    blocks = next(iter(other["candidates"].values()))
+    block = next(iter(blocks.values()))
+    block["note"] = str(block.get("note", "")) + " changed"
+    assert quantisation_key(built, other) != key
+    assert quantisation_key(built, doc, with_margins=False) != key
