@@ -20,6 +20,7 @@ from validation.disturbances import DisturbanceModel, generate
 from validation.engine import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
+REPEATS = 3
 
 
 def main() -> None:
@@ -29,14 +30,17 @@ def main() -> None:
     cases = list(b.cases)
     dist = generate(DisturbanceModel(seed=1), b.dt, 220 * 1000)
     simulate(d, cases[:2], generate(DisturbanceModel(seed=1), b.dt, 2200), period=220)  # compile
-    t = time.perf_counter()
-    sim = simulate(d, cases, dist, period=220, chunks=2)
-    el = time.perf_counter() - t
     n_samples = len(cases) * dist.n
+    times = []
+    for _ in range(REPEATS):  # a shared VM's timings vary by 10 %: all repeats printed, the median used
+        t = time.perf_counter()
+        sim = simulate(d, cases, dist, period=220, chunks=2)
+        times.append(time.perf_counter() - t)
+    el = float(np.median(times))
     rate = n_samples / el
-    print(f"engine: {len(cases)} plant cases x {dist.n} samples = {n_samples:,} PES samples in {el:.2f} s "
-          f"on {os.cpu_count()} cores: {rate / 1e6:.2f} million samples/s "
-          f"({int(sim.diverged.sum())} diverged)")
+    print(f"engine: {len(cases)} plant cases x {dist.n} samples = {n_samples:,} PES samples, "
+          f"{REPEATS} runs in {', '.join(f'{x:.2f}' for x in times)} s on {os.cpu_count()} cores: "
+          f"{rate / 1e6:.2f} million samples/s at the median ({int(sim.diverged.sum())} diverged)")
     n_fr = 220 * 20
     cl = d.closed_loop(discretize(cases[0].vcm, b.dt), discretize(cases[0].pzt, b.dt))
     U = np.vstack([dist.force_A[:n_fr], dist.output_track[:n_fr], dist.noise_track[:n_fr]])

@@ -7,8 +7,10 @@ buffers, never shift-register states.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 __all__ = ["simulate_chunks"]
 
@@ -173,7 +175,7 @@ def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh,
         hd[idk, c] = dhat[c]
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, fastmath={"contract"}, nogil=True)
 def _run_chunk(
     d_force, d_out, d_noise,
     pv_ptr, pv_cols, Av, Bv, Cv, pm_ptr, pm_cols, Am, Bm, Cm, has_pzt,
@@ -280,7 +282,6 @@ def _run_chunk(
                 stats[7, c] += 1.0
 
 
-@njit(cache=True, parallel=True)
 def simulate_chunks(
     n_chunks, bounds,
     d_force, d_out, d_noise,
@@ -290,15 +291,22 @@ def simulate_chunks(
     m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
     u_lim, k0, n_sec, saturate, sec_sum, sec_sq, stats, n_rec, rec_pes, rec_ym, rec_uv, rec_um,
 ):
-    """Run the cases split into ``n_chunks`` contiguous chunks in parallel.
+    """Run the cases split into ``n_chunks`` contiguous chunks, one thread each.
 
     ``stats`` rows: 0 max PES, 1 min PES, 2 sum PES, 3 sum PES^2, 4 sum y_m, 5 sum y_m^2,
     6 max |y_m|, 7 kept samples, 8 saturated samples, 9 diverged flag. The first
     ``n_rec`` cases (in chunk 0) are recorded sample by sample.
+
+    The chunk loop releases the GIL, so Python threads run the chunks in parallel; a
+    numba ``prange`` over chunks ran no faster and doubled the first compilation
+    (11 s against 6 s here), which every fresh install pays once.
     """
-    for ch in prange(n_chunks):
-        a, b = bounds[ch], bounds[ch + 1]
-        rec_on = ch == 0 and n_rec > 0
+
+    def run(ch: int) -> None:
+        a, b = int(bounds[ch]), int(bounds[ch + 1])
+        # Each chunk accumulates into arrays of its own: neighbouring chunks' columns of
+        # one array share cache lines, written every sample by both cores.
+        own_sum, own_sq, own_stats = (np.ascontiguousarray(x[:, a:b]) for x in (sec_sum, sec_sq, stats))
         _run_chunk(
             d_force, d_out, d_noise,
             pv_ptr, pv_cols,
@@ -310,6 +318,14 @@ def simulate_chunks(
             v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
             m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
             u_lim, k0, n_sec, saturate,
-            sec_sum[:, a:b], sec_sq[:, a:b], stats[:, a:b], rec_on,
+            own_sum, own_sq, own_stats, ch == 0 and n_rec > 0,
             rec_pes, rec_ym, rec_uv, rec_um,
         )
+        sec_sum[:, a:b], sec_sq[:, a:b], stats[:, a:b] = own_sum, own_sq, own_stats
+
+    if n_chunks == 1:
+        run(0)
+        return
+    with ThreadPoolExecutor(max_workers=n_chunks) as pool:
+        for f in [pool.submit(run, ch) for ch in range(n_chunks)]:
+            f.result()  # re-raises a chunk's exception
