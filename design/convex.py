@@ -145,9 +145,8 @@ class ConvexResult:
     duals: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def _affine(g: np.ndarray, B: np.ndarray, c: cp.Variable):
-    """Re/Im of ``1 - g h`` with ``h = B c`` as cvxpy expressions."""
-    h = B @ c
+def _affine(g: np.ndarray, h):
+    """Re/Im of ``1 - g h`` as cvxpy expressions."""
     return 1 - cp.multiply(g.real, h), -cp.multiply(g.imag, h)
 
 
@@ -176,7 +175,7 @@ def solve_rdob_q(
     # Scale the objective to about 1 at h = 0 (the variances are ~1e-3 track^2); the
     # objective and the duals are reported unscaled.
     scale = _objective_scale(pb, objective)
-    prob = cp.Problem(cp.Minimize(scale * obj), [x for v in cons.values() for x in v])
+    prob = cp.Problem(cp.Minimize(scale * obj), groups["_definitions"] + [x for v in cons.values() for x in v])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an inaccurate end is raised below, by status
@@ -236,18 +235,23 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     c = cp.Variable(pb.n_taps + 1, name="c")
     Bh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps)
     Bm = cosine_basis(pb.f_mid, pb.dt, pb.n_taps)
+    # h on the main grid as a variable of its own, defined by one dense block h = B c:
+    # every cone below then touches one entry of h instead of all of c, and the KKT
+    # matrix has 1/30 of the nonzeros (a solve about 10x faster, the same optimum).
+    h = cp.Variable(pb.f_hz.size, name="h")
+    definitions = [h == B @ c]
     # Exact S = S0 (1 - g h) / (1 + beta h). Objective and stroke: |1 + beta h| frozen at
     # the linearisation point. Peak, waterbed, low-band share: |1 + beta h| replaced by
     # its affine lower bound, so these cones are an inner (safe) approximation.
-    den, low = pb._denominator(0, B @ c)
+    den, low = pb._denominator(0, h)
     den_h, _ = pb._denominator(1, Bh @ c)
     den_m, low_m = pb._denominator(2, Bm @ c)
-    re, im = _affine(pb.g, B, c)
+    re, im = _affine(pb.g, h)
     s0r, s0i = pb.s0.real, pb.s0.imag
     # S = s0 (1 - g h): Re/Im
     sr = cp.multiply(s0r, re) - cp.multiply(s0i, im)
     si = cp.multiply(s0i, re) + cp.multiply(s0r, im)
-    hr, hi = _affine(pb.g_harm, Bh, c)
+    hr, hi = _affine(pb.g_harm, Bh @ c)
     shr = cp.multiply(pb.s0_harm.real, hr) - cp.multiply(pb.s0_harm.imag, hi)
     shi = cp.multiply(pb.s0_harm.imag, hr) + cp.multiply(pb.s0_harm.real, hi)
     if objective in ("pes_variance", "pes_variance_worst"):
@@ -279,13 +283,12 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     cons: dict[str, list] = {}
     if objective == "harmonic_attenuation":
         cons["harmonic_attenuation"] = [cp.SOC(t * np.broadcast_to(den_h, pb.f_harm.shape), cp.vstack([shr, shi]), axis=0)]
-    h = B @ c
     box = []
     if pb.nonnegative:
         box += [h >= 0, h <= 1]
     cons["h_range"] = box
     if waterbed_db is not None:
-        mr, mi = _affine(pb.g_mid, Bm, c)
+        mr, mi = _affine(pb.g_mid, Bm @ c)
         lim = 10 ** (waterbed_db / 20) * pb.s_base_mid / np.abs(pb.s0_mid)
         cons["waterbed_amplification_db"] = [cp.SOC(cp.multiply(lim, low_m) if pb.at is not None else lim,
                                                     cp.vstack([mr, mi]), axis=0)]
@@ -327,7 +330,7 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
             lim = share * np.abs(pb.one_minus_s_base[sel])
             cons["pzt_low_band_share"] = [cp.SOC(cp.multiply(lim, low[sel]) if pb.at is not None else lim,
                                                  cp.vstack([yr[sel], yi[sel]]), axis=0)]
-    return {"_c": c, "_objective": obj, "_constraints": cons}
+    return {"_c": c, "_objective": obj, "_constraints": cons, "_definitions": definitions}
 
 
 def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, solver, *,
@@ -347,7 +350,7 @@ def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, s
         args[key] = False if key == "mismatch" else None
         g = _build(pb, objective, args["waterbed_db"], args["peak_db"], args["mismatch"], args["s3"], args["speak"],
                    args["share"])
-        prob = cp.Problem(cp.Minimize(g["_objective"]), [x for v in g["_constraints"].values() for x in v])
+        prob = cp.Problem(cp.Minimize(g["_objective"]), g["_definitions"] + [x for v in g["_constraints"].values() for x in v])
         try:
             prob.solve(solver=solver)
         except cp.error.SolverError:

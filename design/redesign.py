@@ -55,13 +55,16 @@ class LoopResponses:
         """The same design and plant on another grid."""
         return LoopResponses(self.design, self.pv_sys, self.pm_sys, f)
 
-    def for_plant(self, pv: control.StateSpace, pm: control.StateSpace | None) -> LoopResponses:
-        """The same design and grid on another plant (controller responses reused)."""
+    def for_plant(self, pv: control.StateSpace, pm: control.StateSpace | None,
+                  responses: tuple[np.ndarray, np.ndarray | None] | None = None) -> LoopResponses:
+        """The same design and grid on another plant (controller responses reused);
+        ``responses`` the plant's ``(P_v, P_m)`` on this grid if already computed."""
         out = copy.copy(self)
         out.pv_sys, out.pm_sys = pv, pm
-        out.pv = freqresp(pv, self.f)
+        pv_f, pm_f = responses if responses is not None else (freqresp(pv, self.f), None)
+        out.pv = pv_f
         if self.dual:
-            out.pm = freqresp(pm, self.f)
+            out.pm = pm_f if pm_f is not None else freqresp(pm, self.f)
         return out
 
     def sensitivity(self, cv: np.ndarray | None = None, cm: np.ndarray | None = None) -> np.ndarray:
@@ -122,11 +125,18 @@ def rdob_problem(
     q = dob.q_filter
     m = q.rel_degree
 
-    def parts(r: LoopResponses, f: np.ndarray):
-        """S_0 (this RDOB off), g, the mismatch factor M_p and T_ym = a + b h."""
-        zm = np.exp(-2j * np.pi * f * dt * m)
-        g = _g(dob, f, dt)
-        pn_inv = freqresp(dob.inverse, f)
+    N = q.period
+    f = nominal.f
+    f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
+    f_mid = f_mid[f_mid < 0.5 / dt]
+    # the plant-independent factors z^-m, g and P_n^-1, once per grid
+    factors = {grid: (np.exp(-2j * np.pi * x * dt * m), _g(dob, x, dt), freqresp(dob.inverse, x))
+               for grid, x in (("main", f), ("mid", f_mid), ("harm", harmonics_hz))}
+
+    def parts(r: LoopResponses, grid: str):
+        """S_0 (this RDOB off), g, the mismatch factor M_p and T_ym = a + b h on ``grid``
+        (``r`` evaluated on it)."""
+        zm, g, pn_inv = factors[grid]
         if loop == "vcm":
             s0 = r.sensitivity(cv=r.cv0)
             if r.dual:
@@ -146,8 +156,7 @@ def rdob_problem(
             b = -r.pm * pn_inv * (g / zm) * s0
         return s0, g, M, a, b
 
-    f = nominal.f
-    s0, g, _, a, b = parts(nominal, f)
+    s0, g, _, a, b = parts(nominal, "main")
     # Exact sensitivity (30): S(h) = S_0 (1 - g h) / (1 + beta h) for real h(w); beta
     # from the exact S with h = 1. Approximation (31) is beta = 0. T_ym has the same
     # denominator and the numerator a + b h above, exactly.
@@ -156,19 +165,16 @@ def rdob_problem(
     def beta(r: LoopResponses, s0r: np.ndarray, gr: np.ndarray) -> np.ndarray:
         s1 = LoopResponses(unit, r.pv_sys, r.pm_sys, r.f).sensitivity()
         return s0r * (1 - gr) / s1 - 1
-    N = q.period
-    f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
-    f_mid = f_mid[f_mid < 0.5 / dt]
     nom_mid, nom_h = nominal.at(f_mid), nominal.at(harmonics_hz)
-    s0m, gm, _, _, _ = parts(nom_mid, f_mid)
-    s0h, gh, _, ah, bh = parts(nom_h, harmonics_hz)
+    s0m, gm, _, _, _ = parts(nom_mid, "mid")
+    s0h, gh, _, ah, bh = parts(nom_h, "harm")
     ref = nominal if reference is None else LoopResponses(reference, nominal.pv_sys, nominal.pm_sys, f)
     s_base_mid = np.abs(ref.at(f_mid).sensitivity())
     beta_f, beta_m, beta_h = beta(nominal, s0, g), beta(nom_mid, s0m, gm), beta(nom_h, s0h, gh)
     # Mismatch bound on every plant: |Q M_p S0_p| <= gamma with |Q| = |g h|
     bound = np.full(f.size, np.inf)
     for r in plants:
-        s0p, gp, Mp, _, _ = parts(r, f)
+        s0p, gp, Mp, _, _ = parts(r, "main")
         denom = np.abs(gp * Mp * s0p)
         with np.errstate(divide="ignore"):
             bound = np.minimum(bound, np.where(denom > 0, gamma / denom, np.inf))
@@ -177,8 +183,8 @@ def rdob_problem(
         rows = []
         for i, w in objective_plants:
             r = plants[i]
-            s0p = parts(r, f)[0]
-            s0hp = parts(r.at(harmonics_hz), harmonics_hz)[0]
+            s0p = parts(r, "main")[0]
+            s0hp = parts(r.at(harmonics_hz), "harm")[0]
             rows.append((s0p, s0hp, w))
         robust = (np.array([x[0] for x in rows]), np.array([x[1] for x in rows]), np.array([x[2] for x in rows]))
     dual = nominal.dual

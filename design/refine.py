@@ -140,9 +140,48 @@ def _ipopt(nlp: dict, x0, lbx, ubx, lbg, ubg, max_iter: int, *, warm: bool = Fal
     return np.asarray(sol["x"]).ravel(), st.get("return_status", "unknown"), int(st.get("iter_count", 0))
 
 
+ACTIVE_RATIO = 0.25  # a row within 6 dB of its limit (the rows are squared magnitudes) is kept
+MAX_ROUNDS = 4
+
+
+def _ipopt_generated(x, f_obj, rows, keep: np.ndarray, x0, lbx, ubx, max_iter: int, *, warm: bool = False):
+    """IPOPT on ``rows <= 1`` by constraint generation.
+
+    Frequency-sampled constraints are thousands of rows of which a few bind, and
+    IPOPT's cost per iteration grows with the rows. Solved on the rows near their limit
+    at ``x0`` (``ACTIVE_RATIO``) and those in ``keep``; every row is then evaluated and
+    the solve repeated from ``x0`` with the rows near their limit at its point added,
+    until no row is broken. The caller checks the end point on every row regardless.
+    Returns ``(x, status, iterations summed, rows used)``.
+    """
+    value = ca.Function("rows", [x], [rows])
+    n_rows = rows.shape[0]
+    active = keep | (np.asarray(value(x0)).ravel() >= ACTIVE_RATIO)
+    total, xs, status = 0, np.asarray(x0, float), "not_solved"
+    for _ in range(MAX_ROUNDS):
+        idx = np.nonzero(active)[0].tolist()
+        xs, status, iters = _ipopt({"x": x, "f": f_obj, "g": rows[idx]}, x0, lbx, ubx, np.full(len(idx), -np.inf),
+                                   np.ones(len(idx)), max_iter, warm=warm)
+        total += iters
+        r = np.asarray(value(xs)).ravel()
+        broken = ~active & ~(r <= 1.0)  # NaN counts as broken
+        if not broken.any():
+            break
+        active |= broken | (r >= ACTIVE_RATIO)
+    return xs, status, total, int(active.sum()) if n_rows else 0
+
+
+FIT_PENALTY = 10.0  # weight of the squared relative excess over the cap in the fit
+
+
 def fit_numerator(pb: RdobDesignProblem, h_target: np.ndarray, order: int, r_max: float, *, max_iter: int = 500) -> IirNumerator:
-    """Least-squares fit of ``|G|^2`` to ``h_target`` on the main grid under the cap
-    ``h <= min(1, h_bound)`` (the warm start)."""
+    """Least-squares fit of ``|G|^2`` to ``h_target`` on the main grid, then scaled under
+    the cap ``h <= min(1, h_bound)`` (the warm start).
+
+    The cap enters the fit as a penalty on its excess (thousands of constraint rows
+    near their limit made each IPOPT iteration 40x dearer for a start point); the
+    gain of ``G`` is then lowered until the cap holds at every point, exactly.
+    """
     w = 2 * np.pi * pb.f_hz * pb.dt
     x = ca.SX.sym("x", 1 + 4 * (order // 2) + 2 * (order % 2))
     h = _h_expr(x, order, w)
@@ -152,9 +191,14 @@ def fit_numerator(pb: RdobDesignProblem, h_target: np.ndarray, order: int, r_max
     x0 = _initial(order, r_max, float(pb.f_hz[np.argmax(h_target)]), pb.dt, lowpass)
     h0 = IirNumerator(order, x0).response(pb.f_hz, pb.dt)
     x0[0] = np.sqrt(float(np.max(h_target)) / max(float(np.max(h0)), 1e-12))
-    cap = np.minimum(1.0, pb.h_bound)
-    xs, _, _ = _ipopt({"x": x, "f": ca.sumsqr(err) / w.size, "g": h / _dm(cap * (1 - CAP_TOL))}, x0, lo, hi,
-                      np.full(w.size, -np.inf), np.ones(w.size), max_iter)
+    cap = np.minimum(1.0, pb.h_bound) * (1 - CAP_TOL)
+    excess = ca.fmax(h / _dm(cap) - 1, 0)
+    f = ca.sumsqr(err) / w.size + FIT_PENALTY * ca.sumsqr(excess) / w.size
+    xs, _, _ = _ipopt({"x": x, "f": f, "g": ca.SX(0, 1)}, x0, lo, hi, np.zeros(0), np.zeros(0), max_iter)
+    over = float(np.max(IirNumerator(order, xs).response(pb.f_hz, pb.dt) / cap))
+    if over > 1:
+        xs = xs.copy()
+        xs[0] /= np.sqrt(over)  # h = k^2 |G_1|^2: the excess removed by the gain alone
     return IirNumerator(order, xs)
 
 
@@ -215,14 +259,15 @@ def refine_numerator(
         f_obj = scale * (ca.dot(_dm(pb.weight), s2) + ca.dot(_dm(pb.p_harm), sh2))
     else:
         f_obj = scale * ca.mmax(sh2)
-    g, lbg, ubg = [], [], []
+    g, keep = [], []
 
     def add(expr, upper):
-        # Normalised to expr / upper <= 1 so that IPOPT sees every constraint at O(1).
+        # Normalised to expr / upper <= 1 so that IPOPT sees every constraint at O(1);
+        # scalar constraints always in the solve, frequency-sampled ones when near
+        # their limit (constraint generation).
         up = np.broadcast_to(np.asarray(upper, float), (expr.shape[0],)).copy()
         g.append(expr / _dm(up))
-        lbg.append(np.full(expr.shape[0], -np.inf))
-        ubg.append(np.ones(expr.shape[0]))
+        keep.append(np.full(expr.shape[0], expr.shape[0] == 1))
 
     cap = np.minimum(1.0, pb.h_bound)
     add(h, cap)
@@ -247,10 +292,9 @@ def refine_numerator(
             sp2, shp2, _, _, _ = _exact_parts(
                 replace(pb, s0=s0p, s0_harm=s0hp, beta=zero, beta_harm=np.zeros_like(pb.g_harm)), h, hh, hm)
             add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)), cap_w)
-    G = ca.vertcat(*g)
     lo, hi = _bounds(order, r_max)
-    xs, status, iters = _ipopt({"x": x, "f": f_obj, "g": G}, start.x, lo, hi, np.concatenate(lbg),
-                               np.concatenate(ubg), max_iter, warm=True)
+    xs, status, iters, _ = _ipopt_generated(x, f_obj, ca.vertcat(*g), np.concatenate(keep), start.x, lo, hi,
+                                            max_iter, warm=True)
     cand = IirNumerator(order, xs)
     got, began = values(cand), values(start)
     limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,

@@ -87,6 +87,8 @@ class Prepared:
     limits: dict[str, float | None]
     gamma: float
     vcm_gamma: float | None = None  # a tighter design bound for the VCM loop's mismatch term
+    plant_responses: list[tuple[np.ndarray, np.ndarray | None]] = field(default_factory=list)  # (P_v, P_m) on f
+    plant_weights: list[np.ndarray] = field(default_factory=list)  # NRRO weight on f, plant by plant
 
     def gamma_for(self, loop: str) -> float:
         return self.vcm_gamma if (loop == "vcm" and self.vcm_gamma is not None) else self.gamma
@@ -118,9 +120,19 @@ def prepare(built: Built) -> Prepared:
         "stroke_peak_track": backed_off("pzt_stroke_peak_pct", 0.01),
         "low_band_share": backed_off("pzt_low_band_share"),
     }
+    # The plant set's responses on the grid, once: every loop problem and check reuses them.
+    responses = [(freqresp(a, f), None if b is None else freqresp(b, f)) for a, b in plants]
     return Prepared(f, k / (N * dt), power, nrro_weight(f, freqresp(pv, f), model, dt), pv, pm, plants, model,
                     limits, lim.get("mismatch_bound", r.mismatch_gamma) * (1 - BACK_OFF_REL),
-                    None if r.vcm_mismatch_gamma is None else r.vcm_mismatch_gamma * (1 - BACK_OFF_REL))
+                    None if r.vcm_mismatch_gamma is None else r.vcm_mismatch_gamma * (1 - BACK_OFF_REL),
+                    responses, [nrro_weight(f, pv_f, model, dt) for pv_f, _ in responses])
+
+
+def _plant_set(prep: Prepared, nominal: LoopResponses) -> list[LoopResponses]:
+    """``nominal``'s design on every plant of the set (the cached plant responses)."""
+    dual = nominal.dual
+    return [nominal.for_plant(pv, pm if dual else None, resp)
+            for (pv, pm), resp in zip(prep.plants, prep.plant_responses)]
 
 
 def loop_problem(built: Built, prep: Prepared, design: DualStageDesign, loop: str,
@@ -130,17 +142,15 @@ def loop_problem(built: Built, prep: Prepared, design: DualStageDesign, loop: st
     ``robust`` False skips choosing the robust objective's plants (not needed to check)."""
     r = built.problem.redesign
     nominal = LoopResponses(design, prep.pv, prep.pm if design.dual_stage else None, prep.f)
-    plants = [nominal.for_plant(pv, pm if design.dual_stage else None) for pv, pm in prep.plants]
+    plants = _plant_set(prep, nominal)
     chosen = None
     if robust and r.objective == "pes_variance_worst":
         # The plants with the largest predicted NRRO variance under the reference design.
         ref = reference or design
-        ref_nom = LoopResponses(ref, prep.pv, prep.pm if ref.dual_stage else None, prep.f)
-        weights = [nrro_weight(prep.f, freqresp(pv, prep.f), prep.model, built.dt) for pv, _ in prep.plants]
-        var = [float(np.sum(w * np.abs(ref_nom.for_plant(pv, pm if ref.dual_stage else None).sensitivity()) ** 2))
-               for w, (pv, pm) in zip(weights, prep.plants)]
+        ref_set = _plant_set(prep, LoopResponses(ref, prep.pv, prep.pm if ref.dual_stage else None, prep.f))
+        var = [float(np.sum(w * np.abs(x.sensitivity()) ** 2)) for w, x in zip(prep.plant_weights, ref_set)]
         order = np.argsort(var)[::-1][: r.worst_plants]
-        chosen = [(int(i), weights[i]) for i in order]
+        chosen = [(int(i), prep.plant_weights[i]) for i in order]
     return rdob_problem(
         design, loop, nominal, plants, weight=prep.weight, harmonics_hz=prep.f_harm, rro_power=prep.rro_power,
         n_taps=getattr(r, f"{loop}_half_taps"), gamma=prep.gamma_for(loop),
@@ -320,8 +330,7 @@ def frequency_checks(built: Built, prep: Prepared, design: DualStageDesign, base
     s_mid = LoopResponses(design, prep.pv, pm, f_mid).sensitivity()
     b_mid = LoopResponses(baseline, prep.pv, prep.pm if baseline.dual_stage else None, f_mid).sensitivity()
     nom = LoopResponses(design, prep.pv, pm, prep.f)
-    peak = max(float(np.max(_db(nom.for_plant(pv, pmi if design.dual_stage else None).sensitivity())))
-               for pv, pmi in prep.plants)
+    peak = max(float(np.max(_db(x.sensitivity()))) for x in _plant_set(prep, nom))
     out = {"waterbed_amplification_db": float(np.max(_db(s_mid) - _db(b_mid))), "peak_sensitivity_db": peak}
     mm = 0.0
     for loop in built.problem.redesign.loops:
