@@ -78,8 +78,10 @@ class RdobDesignProblem:
     at : numerator values on the three grids at which the exact problem is linearised
         (None: approximation (31)).
     plant_s0, plant_s0_harm, plant_weight : ``(P, n)`` ``S_0``, ``S_0`` at the harmonics and
-        NRRO weights of the plants whose largest predicted PES variance the robust
-        objective ``pes_variance_worst`` bounds (approximation (31) on each).
+        NRRO weights of the plants whose predicted PES variance the robust objective
+        ``pes_variance_worst`` averages.
+    plant_beta, plant_beta_harm : ``(P, n)`` their ``beta`` of (30), so that the robust
+        objective uses the exact sensitivity of each plant (None: approximation (31)).
     """
 
     f_hz: np.ndarray
@@ -111,6 +113,34 @@ class RdobDesignProblem:
     plant_s0: np.ndarray | None = None
     plant_s0_harm: np.ndarray | None = None
     plant_weight: np.ndarray | None = None
+    plant_beta: np.ndarray | None = None
+    plant_beta_harm: np.ndarray | None = None
+
+    def plant_denominators(self, h: np.ndarray | None = None, hh: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """``|1 + beta_p h|`` of the robust plants on the main and harmonic grids, at
+        ``h, hh`` (default: the linearisation point); ones under approximation (31)."""
+        P = self.plant_s0.shape[0]
+        if h is None:
+            if self.at is None:
+                return np.ones((P, self.f_hz.size)), np.ones((P, self.f_harm.size))
+            h, hh = self.at[0], self.at[1]
+        if self.plant_beta is None:
+            return np.ones((P, self.f_hz.size)), np.ones((P, self.f_harm.size))
+        return np.abs(1 + self.plant_beta * h), np.abs(1 + self.plant_beta_harm * hh)
+
+    def plant_lower_bounds(self, h) -> list:
+        """Affine lower bounds ``Re(u_p* (1 + beta_p h))`` of the robust plants'
+        ``|1 + beta_p h|``, ``u_p`` the phase at the linearisation point (1 under (31))."""
+        P = self.plant_s0.shape[0]
+        if self.at is None or self.plant_beta is None:
+            return [1.0] * P
+        out = []
+        for bp in self.plant_beta:
+            d0 = 1 + bp * self.at[0]
+            u = d0 / np.abs(d0)
+            out.append(np.real(np.conj(u)) + cp.multiply(np.real(np.conj(u) * bp), h))
+        return out
 
     def linearised_at(self, h: np.ndarray, hh: np.ndarray, hm: np.ndarray) -> RdobDesignProblem:
         """The problem posed on the exact sensitivity (30), linearised at the numerator
@@ -207,13 +237,20 @@ def solve_rdob_q(
     )
 
 
-def _plant_variances(pb: RdobDesignProblem, s, sh, h, hh) -> dict[str, float]:
+def _plant_variances(pb: RdobDesignProblem, s, sh, h, hh, *, exact: bool) -> dict[str, float]:
     """Predicted PES variance on the nominal and the robust plants: their mean (the
     ``pes_variance_worst`` objective) and their largest."""
+    den, den_h = pb.plant_denominators(h, hh) if exact else pb.plant_denominators(np.zeros_like(h),
+                                                                                   np.zeros_like(hh))
     v = [float(np.sum(pb.weight * np.abs(s) ** 2) + np.sum(pb.p_harm * np.abs(sh) ** 2))]
-    v += [float(np.sum(wp * np.abs(s0p * (1 - pb.g * h)) ** 2) + np.sum(pb.p_harm * np.abs(s0hp * (1 - pb.g_harm * hh)) ** 2))
-          for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight)]
-    return {"pes_variance_worst": float(np.mean(v)), "pes_variance_max": float(np.max(v))}
+    peak = 0.0
+    for s0p, s0hp, wp, dp, dhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, den, den_h):
+        sp = s0p * (1 - pb.g * h) / dp
+        peak = max(peak, float(np.max(np.abs(sp))))
+        v.append(float(np.sum(wp * np.abs(sp) ** 2)
+                       + np.sum(pb.p_harm * np.abs(s0hp * (1 - pb.g_harm * hh) / dhp) ** 2)))
+    return {"pes_variance_worst": float(np.mean(v)), "pes_variance_max": float(np.max(v)),
+            "peak_sensitivity_db_plants": float(20 * np.log10(max(peak, 1e-300)))}
 
 
 def _objective_scale(pb: RdobDesignProblem, objective: str) -> float:
@@ -267,13 +304,15 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
             # smooth surrogate of the worst case (the epigraph of the max ends
             # inaccurate in Clarabel on these data).
             terms = [cp.multiply(w, sr), cp.multiply(w, si), cp.multiply(p, shr), cp.multiply(p, shi)]
-            for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight):
+            # each plant's |1 + beta_p h| frozen at the linearisation point, as the nominal's
+            dens, dens_h = pb.plant_denominators()
+            for s0p, s0hp, wp, dp, dhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, dens, dens_h):
                 prr = cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im)
                 pri = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
                 phr = cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi)
                 phi = cp.multiply(s0hp.imag, hr) + cp.multiply(s0hp.real, hi)
-                sw = np.sqrt(wp)
-                ph = np.sqrt(pb.p_harm)
+                sw = np.sqrt(wp) / dp
+                ph = np.sqrt(pb.p_harm) / dhp
                 terms += [cp.multiply(sw, prr), cp.multiply(sw, pri), cp.multiply(ph, phr), cp.multiply(ph, phi)]
             # one cone for all of it (separate sums of squares end inaccurate in Clarabel)
             obj = cp.sum_squares(cp.hstack(terms)) / (1 + len(pb.plant_s0))
@@ -296,6 +335,13 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
         lim = np.full(pb.f_hz.size, 10 ** (peak_db / 20))
         cons["peak_sensitivity_db"] = [cp.SOC(cp.multiply(lim, low) if pb.at is not None else lim,
                                               cp.vstack([sr, si]), axis=0)]
+        if pb.plant_s0 is not None:
+            # and on the robust plants (the thin-margin ones peak far above the nominal)
+            for s0p, low_p in zip(pb.plant_s0, pb.plant_lower_bounds(h)):
+                spr = cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im)
+                spi = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
+                cons["peak_sensitivity_db"].append(cp.SOC(cp.multiply(lim, low_p) if pb.at is not None else lim,
+                                                          cp.vstack([spr, spi]), axis=0))
     if mismatch:
         # Only where the bound bites: with 0 <= h <= 1 a bound above 1 is implied, and
         # the huge bounds where the mismatch vanishes would spoil the conditioning.
@@ -386,9 +432,11 @@ def evaluate_h(pb: RdobDesignProblem, h: np.ndarray, hh: np.ndarray, hm: np.ndar
         "waterbed_amplification_db": float(np.max(20 * np.log10(np.abs(sm) / pb.s_base_mid))),
         "peak_sensitivity_db": float(np.max(20 * np.log10(np.abs(s)))),
         "harmonic_max_abs_s": float(np.max(np.abs(sh))),
-        **(_plant_variances(pb, s, sh, h, hh) if pb.plant_s0 is not None else {}),
+        **(_plant_variances(pb, s, sh, h, hh, exact=exact) if pb.plant_s0 is not None else {}),
         "max_h_over_bound": float(np.max(np.abs(h) / pb.h_bound)) if np.any(np.isfinite(pb.h_bound)) else 0.0,
     }
+    if "peak_sensitivity_db_plants" in out:
+        out["peak_sensitivity_db"] = max(out["peak_sensitivity_db"], out["peak_sensitivity_db_plants"])
     if pb.ym_a is not None:
         y = (pb.ym_a + pb.ym_b * h) / den
         yh = (pb.ym_a_harm + pb.ym_b_harm * hh) / den_h

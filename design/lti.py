@@ -9,6 +9,9 @@ shift register.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -21,6 +24,8 @@ __all__ = [
     "gain",
     "series",
     "close_plant",
+    "resolve_peaks",
+    "PeakSearch",
     "dc_gain",
     "spectral_radius",
 ]
@@ -131,6 +136,66 @@ def close_plant(ctrl: control.StateSpace, plant: control.StateSpace) -> tuple[np
     B = np.vstack([Bp @ Duw, Bw])
     C = np.block([[Duy @ Cp, Cu], [Dzy @ Cp, Cz]])
     return A, B, C, np.vstack([Duw, Dzw])
+
+
+@dataclass(frozen=True)
+class PeakSearch:
+    """The largest local maxima of a magnitude on a grid, each refined between its
+    grid neighbours.
+
+    Attributes
+    ----------
+    f_hz, magnitude : ``(n_peaks,)`` refined peak frequencies [Hz] and magnitudes,
+        largest first.
+    grid_magnitude : ``(n_peaks,)`` the magnitude at the grid point each peak was found at.
+    """
+
+    f_hz: np.ndarray
+    magnitude: np.ndarray
+    grid_magnitude: np.ndarray
+
+    @property
+    def peak(self) -> float:
+        return float(self.magnitude[0]) if self.magnitude.size else 0.0
+
+
+def resolve_peaks(magnitude: Callable[[np.ndarray], np.ndarray], f_hz: ArrayLike, *, values: ArrayLike | None = None,
+                  top: int = 4, points: int = 41, levels: int = 4) -> PeakSearch:
+    """Refine the ``top`` largest local maxima of ``magnitude`` on the grid ``f_hz``.
+
+    A closed-loop pole at radius ``r`` from the unit circle makes a peak about
+    ``(1 - r) / (2 pi dt)`` wide: 0.8 Hz for ``r = 0.9998`` at 26.4 kHz sampling, far
+    narrower than any design grid, which then misses it (27.0 dB on the grid where the
+    peak is 35.7 dB). Each maximum is bracketed by its grid neighbours and the bracket
+    resampled with ``points`` points, ``levels`` times around the running maximum
+    (a bracket shrinks ``(points - 1) / 2``-fold a level); ``magnitude`` is called
+    once a level on all brackets together, and must accept any frequencies [Hz];
+    ``values``, if given, is ``magnitude`` on ``f_hz`` already computed.
+    """
+    f = np.asarray(f_hz, float)
+    m = np.asarray(magnitude(f) if values is None else values, float)
+    if f.size < 3:
+        k = np.array([int(np.argmax(m))]) if f.size else np.zeros(0, int)
+        return PeakSearch(f[k], m[k], m[k])
+    inner = np.nonzero((m[1:-1] >= m[:-2]) & (m[1:-1] >= m[2:]))[0] + 1
+    ends = [i for i, ok in ((0, m[0] > m[1]), (f.size - 1, m[-1] > m[-2])) if ok]
+    cand = np.concatenate([inner, np.array(ends, int)])
+    cand = cand[np.argsort(m[cand])[::-1][:top]]
+    lo = f[np.maximum(cand - 1, 0)]
+    hi = f[np.minimum(cand + 1, f.size - 1)]
+    best_f, best_m = f[cand].copy(), m[cand].copy()
+    for _ in range(levels):
+        grids = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, points)[None, :]
+        vals = np.asarray(magnitude(grids.ravel()), float).reshape(grids.shape)
+        j = np.argmax(vals, axis=1)
+        rows = np.arange(cand.size)
+        better = vals[rows, j] > best_m
+        best_f = np.where(better, grids[rows, j], best_f)
+        best_m = np.where(better, vals[rows, j], best_m)
+        step = (hi - lo) / (points - 1)
+        lo, hi = np.maximum(best_f - step, lo), np.minimum(best_f + step, hi)
+    order = np.argsort(best_m)[::-1]
+    return PeakSearch(best_f[order], best_m[order], m[cand][order])
 
 
 def dc_gain(sys: control.StateSpace) -> float:

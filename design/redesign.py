@@ -183,10 +183,11 @@ def rdob_problem(
         rows = []
         for i, w in objective_plants:
             r = plants[i]
-            s0p = parts(r, "main")[0]
-            s0hp = parts(r.at(harmonics_hz), "harm")[0]
-            rows.append((s0p, s0hp, w))
-        robust = (np.array([x[0] for x in rows]), np.array([x[1] for x in rows]), np.array([x[2] for x in rows]))
+            r_h = r.at(harmonics_hz)
+            s0p, gp = parts(r, "main")[:2]
+            s0hp, ghp = parts(r_h, "harm")[:2]
+            rows.append((s0p, s0hp, w, beta(r, s0p, gp), beta(r_h, s0hp, ghp)))
+        robust = tuple(np.array([x[k] for x in rows]) for k in range(5))
     dual = nominal.dual
     return RdobDesignProblem(
         f_hz=f, dt=dt, g=g, s0=s0, weight=weight, f_harm=harmonics_hz, g_harm=gh, s0_harm=s0h, p_harm=rro_power,
@@ -196,7 +197,8 @@ def rdob_problem(
         low_band_hz=low_band_hz, one_minus_s_base=(1 - ref.sensitivity()) if low_band_hz is not None else None,
         nonnegative=nonnegative, beta=beta_f, beta_mid=beta_m, beta_harm=beta_h,
         plant_s0=None if robust is None else robust[0], plant_s0_harm=None if robust is None else robust[1],
-        plant_weight=None if robust is None else robust[2],
+        plant_weight=None if robust is None else robust[2], plant_beta=None if robust is None else robust[3],
+        plant_beta_harm=None if robust is None else robust[4],
     )
 
 

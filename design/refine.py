@@ -240,7 +240,7 @@ def refine_numerator(
     """Refine to ``|G|^2`` of order ``order`` (see the module docstring).
 
     ``worst_cap``: with the problem's robust plants, also keep their largest predicted
-    PES variance (approximation (31)) within ``worst_cap`` times the convex optimum's.
+    PES variance (exact (30) on each) within ``worst_cap`` times the convex optimum's.
     """
     t0 = time.perf_counter()
     conv = evaluate_h(pb, *h_convex, exact=True)
@@ -285,13 +285,17 @@ def refine_numerator(
         if low_band_share is not None and pb.low_band_hz is not None:
             sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
             add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)
-    if worst_cap is not None and pb.plant_s0 is not None:
-        cap_w = worst_cap * conv["pes_variance_worst"]
-        for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight):
-            zero = np.zeros_like(pb.g)
-            sp2, shp2, _, _, _ = _exact_parts(
-                replace(pb, s0=s0p, s0_harm=s0hp, beta=zero, beta_harm=np.zeros_like(pb.g_harm)), h, hh, hm)
-            add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)), cap_w)
+    if pb.plant_s0 is not None and (worst_cap is not None or peak_sensitivity_db is not None):
+        P = pb.plant_s0.shape[0]
+        betas = (pb.plant_beta, pb.plant_beta_harm) if pb.plant_beta is not None else (
+            np.zeros((P, pb.g.size)), np.zeros((P, pb.g_harm.size)))
+        for s0p, s0hp, wp, bp, bhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, *betas):
+            sp2, shp2, _, _, _ = _exact_parts(replace(pb, s0=s0p, s0_harm=s0hp, beta=bp, beta_harm=bhp), h, hh, hm)
+            if worst_cap is not None:
+                add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)),
+                    worst_cap * conv["pes_variance_worst"])
+            if peak_sensitivity_db is not None:
+                add(sp2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
     lo, hi = _bounds(order, r_max)
     xs, status, iters, _ = _ipopt_generated(x, f_obj, ca.vertcat(*g), np.concatenate(keep), start.x, lo, hi,
                                             max_iter, warm=True)

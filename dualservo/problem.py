@@ -256,7 +256,8 @@ class RedesignSpec(_Strict):
         "largest value over the nominal and the worst_plants plants, or the largest |S| at the harmonics [-]",
     )
     worst_plants: Annotated[int, Field(ge=1, le=54)] = Field(
-        6, description="pes_variance_worst: how many plants of the set, those worst for the baseline, it bounds [-]"
+        6, description="how many plants of the set, those worst for the baseline, the robust objective "
+        "pes_variance_worst averages and the convex problem's peak_sensitivity_db also covers [-]"
     )
     vcm_half_taps: Annotated[int, Field(ge=1, le=200)] = Field(
         24, description="K of the VCM-loop FIR numerator: 2K+1 taps, K forward steps borrowed [samples]"
@@ -285,6 +286,10 @@ class RedesignSpec(_Strict):
         1, description="block-coordinate passes over the loops (joint redesign) [-]"
     )
     refine: bool = Field(False, description="CasADi/IPOPT refinement to a low-order IIR with the exact sensitivity")
+    solve_approximation: bool = Field(
+        True, description="also solve each loop under approximation (31), for the report's comparison with the exact "
+        "(30) optimum (one more convex solve a loop)"
+    )
     refine_order: Annotated[int, Field(ge=1, le=8)] = Field(
         4, description="order of G in the refined h = G(z) G(1/z), at most 8 [-]"
     )

@@ -18,7 +18,7 @@ import numpy as np
 from design.convex import ConvexResult, RdobDesignProblem, cosine_basis, evaluate_h, solve_rdob_q
 from design.dualstage import DualStageDesign
 from design.errors import InfeasibleError, SolverError
-from design.lti import freqresp
+from design.lti import freqresp, resolve_peaks
 from design.plants import discretize
 from design.redesign import LoopResponses, harmonic_grid, rdob_problem, with_numerator
 from dualservo.build import Built
@@ -122,10 +122,42 @@ def prepare(built: Built) -> Prepared:
     }
     # The plant set's responses on the grid, once: every loop problem and check reuses them.
     responses = [(freqresp(a, f), None if b is None else freqresp(b, f)) for a, b in plants]
+    extra = _peak_points(built.candidates[built.baseline_name], pv, pm, plants, responses, f)
+    if extra.size:
+        f = np.unique(np.concatenate([f, extra]))
+        responses = [(freqresp(a, f), None if b is None else freqresp(b, f)) for a, b in plants]
     return Prepared(f, k / (N * dt), power, nrro_weight(f, freqresp(pv, f), model, dt), pv, pm, plants, model,
                     limits, lim.get("mismatch_bound", r.mismatch_gamma) * (1 - BACK_OFF_REL),
                     None if r.vcm_mismatch_gamma is None else r.vcm_mismatch_gamma * (1 - BACK_OFF_REL),
                     responses, [nrro_weight(f, pv_f, model, dt) for pv_f, _ in responses])
+
+
+PEAK_OFFSETS_HZ = np.array([0.0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4])
+
+
+def _resolved_peak(design: DualStageDesign, r: LoopResponses):
+    """The largest |S| peaks of ``design`` on ``r``'s plant, refined off the grid."""
+    pv, pm = r.pv_sys, r.pm_sys
+    return resolve_peaks(lambda x: np.abs(LoopResponses(design, pv, pm, x).sensitivity()), r.f,
+                         values=np.abs(r.sensitivity()), top=2)
+
+
+def _peak_points(design: DualStageDesign, pv, pm, plants, responses, f: np.ndarray) -> np.ndarray:
+    """Grid points around every sensitivity peak of ``design`` on the plant set that the
+    grid does not resolve (refined more than 0.1 dB above its grid value): the lightly
+    damped closed loops of the thin-margin plants peak within a hertz."""
+    nominal = LoopResponses(design, pv, pm if design.dual_stage else None, f)
+    nyq = 0.5 / design.dt
+    out = []
+    for (a, b), resp in zip(plants, responses):
+        ps = _resolved_peak(design, nominal.for_plant(a, b if design.dual_stage else None, resp))
+        for fp, mp, mg in zip(ps.f_hz, ps.magnitude, ps.grid_magnitude):
+            if mp > mg * 10 ** (0.1 / 20):
+                out.append(fp + np.concatenate([-PEAK_OFFSETS_HZ[:0:-1], PEAK_OFFSETS_HZ]))
+    if not out:
+        return np.zeros(0)
+    x = np.concatenate(out)
+    return x[(x > 0) & (x < nyq)]
 
 
 def _plant_set(prep: Prepared, nominal: LoopResponses) -> list[LoopResponses]:
@@ -144,7 +176,9 @@ def loop_problem(built: Built, prep: Prepared, design: DualStageDesign, loop: st
     nominal = LoopResponses(design, prep.pv, prep.pm if design.dual_stage else None, prep.f)
     plants = _plant_set(prep, nominal)
     chosen = None
-    if robust and r.objective == "pes_variance_worst":
+    # The robust plants: for the robust objective, and for the peak |S| limit on the
+    # plants whose sensitivity peaks far above the nominal's.
+    if robust and (r.objective == "pes_variance_worst" or prep.limits["peak_sensitivity_db"] is not None):
         # The plants with the largest predicted NRRO variance under the reference design.
         ref = reference or design
         ref_set = _plant_set(prep, LoopResponses(ref, prep.pv, prep.pm if ref.dual_stage else None, prep.f))
@@ -225,10 +259,12 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
             baseline = _baseline_values(pb0, design, loop)
             dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
             point = tuple(np.real(dob.q_filter.h_response(f, built.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid))
-            try:
-                approx = _solve(pb0, prep, loop, r)
-            except ProblemError:
-                approx = None
+            approx = None
+            if r.solve_approximation:
+                try:
+                    approx = _solve(pb0, prep, loop, r)
+                except ProblemError:
+                    pass
             key = OBJECTIVE_KEY[r.objective]
             best, best_obj, k = None, baseline.get(key, np.inf) if key != "harmonic_max_abs_s" else np.inf, 0
             stopped = ""
@@ -308,11 +344,16 @@ def refine_design(built: Built, prep: Prepared, start: DualStageDesign, name: st
             stroke_3sigma_track=prep.limits["stroke_3sigma_track"], stroke_peak_track=prep.limits["stroke_peak_track"],
             low_band_share=prep.limits["low_band_share"] if loop == "pzt" else None, max_iter=r.refine_max_iter,
         )
+        out.append((loop, res, pb))
+        if not (res.accepted or res.start_feasible):
+            # Neither IPOPT's point nor its start meets every limit: the loop keeps its
+            # convex FIR numerator (feasible by construction); the record says so.
+            design = replace(design, name=name)
+            continue
         b, a = res.numerator.ba()
         h = zero_phase_from_causal(b, a, max_advance=dob.q_filter.period - dob.q_filter.rel_degree - 1, tol=1e-10,
                                    label=f"refined |G|^2, G of order {r.refine_order}")
         design = with_numerator(design, loop, h, name)
-        out.append((loop, res, pb))
     return design, out
 
 
@@ -330,7 +371,8 @@ def frequency_checks(built: Built, prep: Prepared, design: DualStageDesign, base
     s_mid = LoopResponses(design, prep.pv, pm, f_mid).sensitivity()
     b_mid = LoopResponses(baseline, prep.pv, prep.pm if baseline.dual_stage else None, f_mid).sensitivity()
     nom = LoopResponses(design, prep.pv, pm, prep.f)
-    peak = max(float(np.max(_db(x.sensitivity()))) for x in _plant_set(prep, nom))
+    # every plant's peak refined off the grid (the thin-margin plants' peaks are ~1 Hz wide)
+    peak = max(float(_db(_resolved_peak(design, x).peak)) for x in _plant_set(prep, nom))
     out = {"waterbed_amplification_db": float(np.max(_db(s_mid) - _db(b_mid))), "peak_sensitivity_db": peak}
     mm = 0.0
     for loop in built.problem.redesign.loops:
@@ -480,6 +522,8 @@ def _refine_record(loop: str, res) -> dict:
     return {
         "loop": loop, "order": res.numerator.order, "ipopt_status": res.status, "accepted": res.accepted,
         "start_feasible": res.start_feasible,
+        "numerator_used": ("refined IIR" if (res.accepted or res.start_feasible)
+                           else "convex FIR (no feasible IIR found)"),
         "iterations": res.iterations, "solve_time_s": res.solve_time_s, "objective": res.objective,
         "start_objective": res.start_objective, "convex_objective": res.convex_objective,
         "sos": res.numerator.sos.tolist(), "achieved": res.achieved,

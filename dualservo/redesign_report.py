@@ -64,13 +64,14 @@ def redesign_sections(built, prep, designs: dict, baseline: str, steps, refineme
                   "at every harmonic, on the nominal plant. The exact figures use the sensitivity (30); the "
                   "sequential-convex passes keep every exact constraint satisfied.")
         if record["refined"]:
-            rows = [[x["loop"], x["order"], x["ipopt_status"], x["accepted"], x["start_feasible"], x["iterations"],
-                     x["solve_time_s"], 300 * np.sqrt(x["start_objective"]), 300 * np.sqrt(x["objective"]),
-                     300 * np.sqrt(x["convex_objective"])] for x in record["refined"]]
-            page.table(["loop", "order of G", "IPOPT status", "IPOPT point kept", "start feasible", "iterations",
-                        "time [s]", "start (fit) [%TP]", "refined [%TP]", "convex FIR [%TP]"], rows)
-            page.text("The refinement starts from a least-squares fit of |G|^2 to the convex numerator under the "
-                      "mismatch cap; IPOPT's point is kept only when feasible and no worse than that start.")
+            rows = [[x["loop"], x["order"], x["ipopt_status"], x["accepted"], x["start_feasible"],
+                     x["numerator_used"], x["iterations"], x["solve_time_s"], 300 * np.sqrt(x["start_objective"]),
+                     300 * np.sqrt(x["objective"]), 300 * np.sqrt(x["convex_objective"])] for x in record["refined"]]
+            page.table(["loop", "order of G", "IPOPT status", "IPOPT point kept", "start feasible", "numerator used",
+                        "iterations", "time [s]", "start (fit) [%TP]", "refined [%TP]", "convex FIR [%TP]"], rows)
+            page.text("The refinement starts from a least-squares fit of |G|^2 to the convex numerator, scaled under "
+                      "the mismatch cap; IPOPT's point is kept only when feasible and no worse than that start. When "
+                      "neither meets every limit, the loop keeps its convex FIR numerator.")
 
     def accounting(page: Page) -> None:
         page.heading("Waterbed accounting (Bode sensitivity integral)")
