@@ -31,13 +31,13 @@ def instance(n_log: int, per_harmonic: int, half_taps: int):
 
 
 def main() -> None:
-    print("Convex VCM-loop Q problem (Clarabel; waterbed 1 dB, peak 10 dB, mismatch on 54 plants, stroke)")
+    print("Convex VCM-loop Q problem (Clarabel; waterbed 1 dB, peak 36 dB on the nominal and 6 robust plants, mismatch on 54 plants, stroke)")
     print(f"{'grid points':>11} {'FIR taps':>8} {'variables':>9} {'solve [s]':>9} {'wall [s]':>8} {'iters':>5} status")
     for n_log, per in ((300, 3), (1200, 9), (3000, 15)):
         for K in (8, 24, 48):
             b, prep, pb = instance(n_log, per, K)
             t = time.perf_counter()
-            r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, stroke_3sigma_track=0.197,
+            r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=36.0, stroke_3sigma_track=0.197,
                              stroke_peak_track=0.197, allow_inaccurate=True)
             wall = time.perf_counter() - t
             print(f"{pb.f_hz.size:>11} {2 * K + 1:>8} {K + 1:>9} {r.solve_time_s:>9.3f} {wall:>8.2f} {r.iterations:>5} "
@@ -46,10 +46,10 @@ def main() -> None:
     print("CasADi/IPOPT refinement (limited-memory Hessian) on the 1200-point grid, from the 49-tap convex optimum")
     print(f"{'order of G':>10} {'wall [s]':>8} {'iters':>5} {'status':>28} {'kept':>5}")
     b, prep, pb = instance(1200, 9, 24)
-    r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0)
+    r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=36.0, allow_inaccurate=True)
     point = tuple(cosine_basis(f, b.dt, pb.n_taps) @ r.coefficients for f in (pb.f_hz, pb.f_harm, pb.f_mid))
     for order in (2, 4, 6, 8):
-        res = refine_numerator(pb, point, order=order, r_max=0.9, waterbed_db=1.0, peak_sensitivity_db=10.0,
+        res = refine_numerator(pb, point, order=order, r_max=0.9, waterbed_db=1.0, peak_sensitivity_db=36.0,
                                max_iter=150)
         print(f"{order:>10} {res.solve_time_s:>8.2f} {res.iterations:>5} {res.status:>28} {str(res.accepted):>5}")
     print(f"\nPES3σ predicted [%TP]: convex {300 * np.sqrt(r.achieved['pes_variance']):.3f}")
