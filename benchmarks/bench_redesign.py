@@ -31,7 +31,8 @@ def instance(n_log: int, per_harmonic: int, half_taps: int):
 
 
 def main() -> None:
-    print("Convex VCM-loop Q problem (Clarabel; waterbed 1 dB, peak 36 dB on the nominal and 6 robust plants, mismatch on 54 plants, stroke)")
+    print("Convex VCM-loop Q problem (Clarabel; waterbed 1 dB, peak 36 dB on the nominal and 6 robust plants, "
+          "mismatch on 54 plants, stroke)")
     print(f"{'grid points':>11} {'FIR taps':>8} {'variables':>9} {'solve [s]':>9} {'wall [s]':>8} {'iters':>5} status")
     for n_log, per in ((300, 3), (1200, 9), (3000, 15)):
         for K in (8, 24, 48):
