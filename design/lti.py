@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+import scipy.linalg as sla
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -204,8 +205,9 @@ def dc_gain(sys: control.StateSpace) -> float:
 
 
 def spectral_radius(A: ArrayLike) -> float:
-    """Largest eigenvalue modulus of ``A`` (0 for an empty matrix)."""
-    A = np.asarray(A, dtype=float)
+    """Largest eigenvalue modulus of ``A`` (0 for an empty matrix), from all its
+    eigenvalues (LAPACK ``dgeev``, balanced, on a copy)."""
+    A = np.array(A, dtype=float)
     if A.size == 0:
         return 0.0
-    return float(np.max(np.abs(np.linalg.eigvals(A))))
+    return float(np.max(np.abs(sla.eigvals(A, check_finite=False, overwrite_a=True))))

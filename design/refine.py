@@ -152,10 +152,9 @@ def _ipopt_generated(x, f_obj, rows, keep: np.ndarray, x0, lbx, ubx, max_iter: i
     at ``x0`` (``ACTIVE_RATIO``) and those in ``keep``; every row is then evaluated and
     the solve repeated from ``x0`` with the rows near their limit at its point added,
     until no row is broken. The caller checks the end point on every row regardless.
-    Returns ``(x, status, iterations summed, rows used)``.
+    Returns ``(x, status, iterations summed)``.
     """
     value = ca.Function("rows", [x], [rows])
-    n_rows = rows.shape[0]
     active = keep | (np.asarray(value(x0)).ravel() >= ACTIVE_RATIO)
     total, xs, status = 0, np.asarray(x0, float), "not_solved"
     for _ in range(MAX_ROUNDS):
@@ -168,7 +167,7 @@ def _ipopt_generated(x, f_obj, rows, keep: np.ndarray, x0, lbx, ubx, max_iter: i
         if not broken.any():
             break
         active |= broken | (r >= ACTIVE_RATIO)
-    return xs, status, total, int(active.sum()) if n_rows else 0
+    return xs, status, total
 
 
 FIT_PENALTY = 10.0  # weight of the squared relative excess over the cap in the fit
@@ -297,7 +296,7 @@ def refine_numerator(
             if peak_sensitivity_db is not None:
                 add(sp2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
     lo, hi = _bounds(order, r_max)
-    xs, status, iters, _ = _ipopt_generated(x, f_obj, ca.vertcat(*g), np.concatenate(keep), start.x, lo, hi,
+    xs, status, iters = _ipopt_generated(x, f_obj, ca.vertcat(*g), np.concatenate(keep), start.x, lo, hi,
                                             max_iter, warm=True)
     cand = IirNumerator(order, xs)
     got, began = values(cand), values(start)

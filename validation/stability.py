@@ -11,15 +11,15 @@ import hashlib
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 from joblib import Parallel, delayed
 from threadpoolctl import threadpool_limits
 
 from design.dualstage import DualStageDesign
+from design.lti import spectral_radius
 from design.plants import PlantCase, discretize
 from validation.cache import RunCache
 
-__all__ = ["CaseStability", "case_stability", "design_digest", "spectral_radius", "stability_sweep"]
+__all__ = ["CaseStability", "case_stability", "design_digest", "stability_sweep"]
 
 
 @dataclass(frozen=True)
@@ -34,13 +34,6 @@ class CaseStability:
     @property
     def stable(self) -> bool:
         return bool(np.isfinite(self.spectral_radius) and self.spectral_radius < 1.0)
-
-
-def spectral_radius(A: np.ndarray) -> float:
-    if A.size == 0:
-        return 0.0
-    w = sla.eigvals(np.array(A, dtype=float), check_finite=False, overwrite_a=True)
-    return float(np.max(np.abs(w)))
 
 
 def case_stability(design: DualStageDesign, case: PlantCase, dt: float) -> CaseStability:
