@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from design.convex import cosine_basis, solve_rdob_q
+from design.convex import SOLVER_OPTIONS, cosine_basis, solve_rdob_q
 from design.refine import refine_numerator
 from dualservo.build import build
 from dualservo.problem import _read_toml, parse_problem
@@ -54,6 +54,38 @@ def main() -> None:
                                max_iter=150)
         print(f"{order:>10} {res.solve_time_s:>8.2f} {res.iterations:>5} {res.status:>28} {str(res.accepted):>5}")
     print(f"\nPES3σ predicted [%TP]: convex {300 * np.sqrt(r.achieved['pes_variance']):.3f}")
+    print()
+    joint_ldl()
+
+
+def joint_ldl() -> None:
+    """Clarabel's defaults against the project's LDL settings on redesign_joint's PZT
+    problem (401 taps, first exact pass), the same data and limits."""
+    path = ROOT / "problems" / "redesign_joint.toml"
+    data = _read_toml(path, (path.resolve(),))
+    b = build(parse_problem(data, str(path)), str(path))
+    prep = prepare(b)
+    base = b.candidates[b.baseline_name]
+    pb0 = loop_problem(b, prep, base, "pzt", reference=base)
+    q = base.pzt_dob.q_filter
+    pb = pb0.linearised_at(*(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid)))
+    lim = prep.limits
+    print(f"Clarabel on redesign_joint's PZT problem ({2 * pb.n_taps + 1} taps, {pb.f_hz.size} points, "
+          "objective pes_variance_worst)")
+    print(f"{'settings':>44} {'solve [s]':>9} {'iters':>5} {'objective':>14} status")
+    got = {}
+    for label, opts in (("defaults (qdldl, <= 10 refinement steps)", {}),
+                        ("SOLVER_OPTIONS " + str(SOLVER_OPTIONS["CLARABEL"]["direct_solve_method"]),
+                         SOLVER_OPTIONS["CLARABEL"])):
+        r = solve_rdob_q(pb, objective="pes_variance_worst", waterbed_db=lim["waterbed_db"],
+                         peak_sensitivity_db=lim["peak_sensitivity_db"], stroke_3sigma_track=lim["stroke_3sigma_track"],
+                         stroke_peak_track=lim["stroke_peak_track"], low_band_share=lim["low_band_share"],
+                         allow_inaccurate=True, solver_options=opts)
+        got[label] = r
+        print(f"{label:>44} {r.solve_time_s:>9.2f} {r.iterations:>5} {r.objective:>14.10e} {r.status}")
+    a, c = got.values()
+    ratio, diff = a.solve_time_s / c.solve_time_s, abs(a.objective / c.objective - 1)
+    print(f"ratio {ratio:.2f}x; objectives differ by {diff:.1e}")
 
 
 if __name__ == "__main__":

@@ -149,7 +149,7 @@ class RdobDesignProblem:
 
     def _denominator(self, grid: int, h):
         """``(|1 + beta h_0|, Re(u* (1 + beta h)))`` on one grid, ``u`` the phase of
-        ``1 + beta h_0``: the frozen magnitude (objective) and the affine lower bound
+        ``1 + beta h_0``: the frozen magnitude (stroke, harmonic attenuation) and the affine lower bound
         of ``|1 + beta h|`` (constraints). Under (31): ``(1, 1)``."""
         if self.at is None:
             return 1.0, 1.0
@@ -175,6 +175,14 @@ class ConvexResult:
     duals: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+# Clarabel's supernodal LDL (faer) with at most 3 refinement steps a solve: the
+# dense numerator block makes the factor large. A 401-tap PZT problem took 33.0 s with
+# the defaults (qdldl, up to 10 refinement steps) and 17.9 s with these on 3068 points
+# and 3 robust plants, 14.7 s and 10.8 s on redesign_joint's (2887 points, 1 plant;
+# benchmarks/bench_redesign.py), the optimum the same to 1e-9 relative.
+SOLVER_OPTIONS = {"CLARABEL": {"direct_solve_method": "faer", "max_threads": 1, "iterative_refinement_max_iter": 3}}
+
+
 def _affine(g: np.ndarray, h):
     """Re/Im of ``1 - g h`` as cvxpy expressions."""
     return 1 - cp.multiply(g.real, h), -cp.multiply(g.imag, h)
@@ -193,12 +201,14 @@ def solve_rdob_q(
     solver: str = "CLARABEL",
     verbose: bool = False,
     allow_inaccurate: bool = False,
+    solver_options: dict | None = None,
 ) -> ConvexResult:
     """Solve the SOCP; raise :class:`InfeasibleError` naming the constraint groups
     that make it infeasible, :class:`SolverError` on any other non-optimal status.
 
     ``allow_inaccurate``: return an ``optimal_inaccurate`` end (its ``status`` says so)
-    for the caller to verify, instead of raising."""
+    for the caller to verify, instead of raising. ``solver_options``: passed to the
+    solver (default :data:`SOLVER_OPTIONS` for it)."""
     groups = _build(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
                     stroke_peak_track, low_band_share)
     c, obj, cons = groups["_c"], groups["_objective"], groups["_constraints"]
@@ -209,7 +219,8 @@ def solve_rdob_q(
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an inaccurate end is raised below, by status
-            prob.solve(solver=solver, verbose=verbose)
+            opts = SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options
+            prob.solve(solver=solver, verbose=verbose, **opts)
     except cp.error.SolverError as exc:
         # A numerical failure is often a feasible set that is empty or has no interior:
         # name the constraint groups whose removal alone lets the solve succeed.
@@ -267,6 +278,47 @@ def _flat(dual) -> np.ndarray:
     return np.atleast_1d(np.asarray(dual, float)).ravel()
 
 
+def _ratio_epigraph(xr, xi, beta: np.ndarray, h, h0: np.ndarray):
+    """``t >= (xr^2 + xi^2) / l(h)`` elementwise, ``l(h) = |d0|^2 + 2 Re(conj(d0) beta)(h - h0)``
+    with ``d0 = 1 + beta h0``: the tangent at ``h0`` of ``|1 + beta h|^2``, convex in real
+    ``h``, hence below it everywhere. So ``sum t`` bounds ``sum |x|^2 / |1 + beta h|^2``
+    from above and equals it at ``h0``. Returns ``(t, rotated second-order cone)``."""
+    d0 = 1 + beta * h0
+    # divided through by |d0|^2 (then l = 1 at h0), which keeps the cones well scaled
+    ell = 1 + cp.multiply(2 * np.real(np.conj(d0) * beta) / np.abs(d0) ** 2, h - h0)
+    r = 2 / np.abs(d0)
+    t = cp.Variable(beta.size)
+    return t, cp.SOC(t + ell, cp.vstack([cp.multiply(r, xr), cp.multiply(r, xi), t - ell]), axis=0)
+
+
+def _majorised(pb, k: float, sr, si, shr, shi, h, hh, objective: str):
+    """The PES-variance objective on the exact sensitivity (30), times ``k``, as a
+    majoriser touching it at the linearisation point (:func:`_ratio_epigraph` on every
+    grid point of the nominal and, for ``pes_variance_worst``, the robust plants'
+    mean); returns ``(objective / k, cones)``."""
+    rk = np.sqrt(k)
+    rows = [(sr, si, shr, shi, pb.weight, pb.beta, pb.beta_harm)]
+    if objective == "pes_variance_worst":
+        if pb.plant_s0 is None:
+            raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
+        re, im = _affine(pb.g, h)
+        hr, hi = _affine(pb.g_harm, hh)
+        for s0p, s0hp, wp, bp, bhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, pb.plant_beta,
+                                          pb.plant_beta_harm):
+            rows.append((cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im),
+                         cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im),
+                         cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi),
+                         cp.multiply(s0hp.imag, hr) + cp.multiply(s0hp.real, hi), wp, bp, bhp))
+    total, cones = 0, []
+    for xr, xi, xhr, xhi, w, beta, beta_h in rows:
+        a, b = rk * np.sqrt(w), rk * np.sqrt(pb.p_harm)
+        t, cone = _ratio_epigraph(cp.multiply(a, xr), cp.multiply(a, xi), beta, h, pb.at[0])
+        th, cone_h = _ratio_epigraph(cp.multiply(b, xhr), cp.multiply(b, xhi), beta_h, hh, pb.at[1])
+        total = total + cp.sum(t) + cp.sum(th)
+        cones += [cone, cone_h]
+    return total / (k * len(rows)), cones
+
+
 def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
     c = cp.Variable(pb.n_taps + 1, name="c")
@@ -276,46 +328,50 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     # every cone below then touches one entry of h instead of all of c, and the KKT
     # matrix has 1/30 of the nonzeros (a solve about 10x faster, the same optimum).
     h = cp.Variable(pb.f_hz.size, name="h")
-    definitions = [h == B @ c]
-    # Exact S = S0 (1 - g h) / (1 + beta h). Objective and stroke: |1 + beta h| frozen at
-    # the linearisation point. Peak, waterbed, low-band share: |1 + beta h| replaced by
-    # its affine lower bound, so these cones are an inner (safe) approximation.
+    # and likewise on the harmonic and midway grids
+    hh = cp.Variable(pb.f_harm.size, name="h_harm")
+    hm = cp.Variable(pb.f_mid.size, name="h_mid")
+    definitions = [h == B @ c, hh == Bh @ c, hm == Bm @ c]
+    # Exact S = S0 (1 - g h) / (1 + beta h). Objective: majorised (below). Stroke:
+    # |1 + beta h| frozen at the linearisation point (checked exactly after the pass).
+    # Peak, waterbed, low-band share: |1 + beta h| replaced by its affine lower bound,
+    # so these cones are an inner (safe) approximation.
     den, low = pb._denominator(0, h)
-    den_h, _ = pb._denominator(1, Bh @ c)
-    den_m, low_m = pb._denominator(2, Bm @ c)
+    den_h, _ = pb._denominator(1, hh)
+    den_m, low_m = pb._denominator(2, hm)
     re, im = _affine(pb.g, h)
     s0r, s0i = pb.s0.real, pb.s0.imag
     # S = s0 (1 - g h): Re/Im
     sr = cp.multiply(s0r, re) - cp.multiply(s0i, im)
     si = cp.multiply(s0i, re) + cp.multiply(s0r, im)
-    hr, hi = _affine(pb.g_harm, Bh @ c)
+    hr, hi = _affine(pb.g_harm, hh)
     shr = cp.multiply(pb.s0_harm.real, hr) - cp.multiply(pb.s0_harm.imag, hi)
     shi = cp.multiply(pb.s0_harm.imag, hr) + cp.multiply(pb.s0_harm.real, hi)
-    if objective in ("pes_variance", "pes_variance_worst"):
-        w = np.sqrt(pb.weight) / den
-        p = np.sqrt(pb.p_harm) / den_h
-        obj = cp.sum_squares(cp.multiply(w, sr)) + cp.sum_squares(cp.multiply(w, si)) \
-            + cp.sum_squares(cp.multiply(p, shr)) + cp.sum_squares(cp.multiply(p, shi))
+    if objective in ("pes_variance", "pes_variance_worst") and pb.at is not None:
+        # On the exact sensitivity: each term |x|^2 / |1 + beta h|^2 majorised by
+        # |x|^2 / l(h), l the tangent of |1 + beta h|^2 at the linearisation point, so a
+        # pass is a majorise-minimise step that sees how h moves the denominator (the
+        # thin-margin plants' peaks move with it; a frozen |1 + beta h| hid that).
+        k = _objective_scale(pb, objective)
+        obj, parts = _majorised(pb, k, sr, si, shr, shi, h, hh, objective)
+        definitions += parts
+    elif objective in ("pes_variance", "pes_variance_worst"):
+        # Under approximation (31) every denominator is 1: a sum of squares.
+        terms = [sr, si, shr, shi]
+        weights = [np.sqrt(pb.weight)] * 2 + [np.sqrt(pb.p_harm)] * 2
         if objective == "pes_variance_worst":
             if pb.plant_s0 is None:
                 raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
             # The mean over the nominal and the listed plants (those worst for the
-            # baseline) of the predicted PES variance |S_0,p (1 - g h)|^2 weighted: a
-            # smooth surrogate of the worst case (the epigraph of the max ends
-            # inaccurate in Clarabel on these data).
-            terms = [cp.multiply(w, sr), cp.multiply(w, si), cp.multiply(p, shr), cp.multiply(p, shi)]
-            # each plant's |1 + beta_p h| frozen at the linearisation point, as the nominal's
-            dens, dens_h = pb.plant_denominators()
-            for s0p, s0hp, wp, dp, dhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, dens, dens_h):
-                prr = cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im)
-                pri = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
-                phr = cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi)
-                phi = cp.multiply(s0hp.imag, hr) + cp.multiply(s0hp.real, hi)
-                sw = np.sqrt(wp) / dp
-                ph = np.sqrt(pb.p_harm) / dhp
-                terms += [cp.multiply(sw, prr), cp.multiply(sw, pri), cp.multiply(ph, phr), cp.multiply(ph, phi)]
-            # one cone for all of it (separate sums of squares end inaccurate in Clarabel)
-            obj = cp.sum_squares(cp.hstack(terms)) / (1 + len(pb.plant_s0))
+            # baseline) of the predicted PES variance |S_0,p (1 - g h)|^2 weighted.
+            for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight):
+                terms += [cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im),
+                          cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im),
+                          cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi),
+                          cp.multiply(s0hp.imag, hr) + cp.multiply(s0hp.real, hi)]
+                weights += [np.sqrt(wp)] * 2 + [np.sqrt(pb.p_harm)] * 2
+        # one cone for all of it (separate sums of squares end inaccurate in Clarabel)
+        obj = cp.sum_squares(cp.hstack([cp.multiply(w, x) for w, x in zip(weights, terms)])) / (len(terms) // 4)
     else:
         t = cp.Variable(name="t")
         obj = t
@@ -327,7 +383,7 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
         box += [h >= 0, h <= 1]
     cons["h_range"] = box
     if waterbed_db is not None:
-        mr, mi = _affine(pb.g_mid, Bm @ c)
+        mr, mi = _affine(pb.g_mid, hm)
         lim = 10 ** (waterbed_db / 20) * pb.s_base_mid / np.abs(pb.s0_mid)
         cons["waterbed_amplification_db"] = [cp.SOC(cp.multiply(lim, low_m) if pb.at is not None else lim,
                                                     cp.vstack([mr, mi]), axis=0)]
@@ -353,24 +409,24 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
         yb = pb.ym_b + 0j
         yr = ya.real + cp.multiply(yb.real, h)
         yi = ya.imag + cp.multiply(yb.imag, h)
-        if s3 is not None:
-            w = np.sqrt(pb.weight) / den
-            cons["pzt_stroke_3sigma"] = [3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)])) <= s3]
-        if speak is not None:
-            hh = Bh @ c
+        w = np.sqrt(pb.weight) / den
+        sigma3 = 3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)]))
+        if speak is None:
+            if s3 is not None:
+                cons["pzt_stroke_3sigma"] = [sigma3 <= s3]
+        else:
             yhr = pb.ym_a_harm.real + cp.multiply(pb.ym_b_harm.real, hh)
             yhi = pb.ym_a_harm.imag + cp.multiply(pb.ym_b_harm.imag, hh)
             amp = np.sqrt(2 * pb.p_harm)  # sinusoid amplitude of each harmonic
             # Epigraph form (better conditioned than a sum of norms): |T_ym(f_k)| <= t_k,
-            # 3 sigma <= u, sum_k A_k t_k + u <= limit.
+            # 3 sigma <= u, sum_k A_k t_k + u <= limit; the 3-sigma limit is then u <= s3
+            # (the same set, and one cone over the grid instead of two).
             tk = cp.Variable(pb.f_harm.size, name="t_harm")
             u = cp.Variable(name="u_3sigma")
-            w = np.sqrt(pb.weight) / den
-            epi = [cp.SOC(tk, cp.vstack([yhr, yhi]), axis=0),
-                   cp.SOC(u / 3, cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)]))]
-            peak = cp.sum(cp.multiply(amp / den_h, tk)) + (u if s3 is not None else 0)
-            cons["pzt_stroke_peak_epigraph"] = epi if s3 is not None else epi[:1]
-            cons["pzt_stroke_peak"] = [peak <= speak]
+            cons["pzt_stroke_peak_epigraph"] = [cp.SOC(tk, cp.vstack([yhr, yhi]), axis=0), sigma3 <= u]
+            cons["pzt_stroke_peak"] = [cp.sum(cp.multiply(amp / den_h, tk)) + u <= speak]
+            if s3 is not None:
+                cons["pzt_stroke_3sigma"] = [u <= s3]
         if share is not None and pb.low_band_hz is not None:
             sel = pb.f_hz <= pb.low_band_hz
             lim = share * np.abs(pb.one_minus_s_base[sel])

@@ -249,13 +249,28 @@ def refine_numerator(
     def values(num: IirNumerator) -> dict[str, float]:
         return evaluate_h(pb, *(num.response(f, pb.dt) for f in grids), exact=True)
 
-    key = "pes_variance" if objective == "pes_variance" else "harmonic_max_abs_s"
+    variance = objective in ("pes_variance", "pes_variance_worst")
+    key = objective if variance else "harmonic_max_abs_s"
+    if objective == "pes_variance_worst" and pb.plant_s0 is None:
+        raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
     x = ca.SX.sym("x", start.x.size)
     h, hh, hm = (_h_expr(x, order, 2 * np.pi * f * pb.dt) for f in grids)
     s2, sh2, sm2, t2, th2 = _exact_parts(pb, h, hh, hm)
-    scale = 1.0 / max(conv[key] ** (1 if key == "pes_variance" else 2), 1e-30)
-    if objective == "pes_variance":
-        f_obj = scale * (ca.dot(_dm(pb.weight), s2) + ca.dot(_dm(pb.p_harm), sh2))
+    # each robust plant's |S|^2 on the grid and at the harmonics, exact (30)
+    plant_parts = []
+    if pb.plant_s0 is not None:
+        P = pb.plant_s0.shape[0]
+        betas = (pb.plant_beta, pb.plant_beta_harm) if pb.plant_beta is not None else (
+            np.zeros((P, pb.g.size)), np.zeros((P, pb.g_harm.size)))
+        for s0p, s0hp, wp, bp, bhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, *betas):
+            sp2, shp2, _, _, _ = _exact_parts(replace(pb, s0=s0p, s0_harm=s0hp, beta=bp, beta_harm=bhp), h, hh, hm)
+            plant_parts.append((wp, sp2, shp2))
+    scale = 1.0 / max(conv[key] ** (1 if variance else 2), 1e-30)
+    if variance:
+        # the nominal's predicted PES variance, or its mean with the robust plants' (as
+        # the convex objective of the same name)
+        terms = [(pb.weight, s2, sh2)] + (plant_parts if objective == "pes_variance_worst" else [])
+        f_obj = scale * sum(ca.dot(_dm(w), a) + ca.dot(_dm(pb.p_harm), b) for w, a, b in terms) / len(terms)
     else:
         f_obj = scale * ca.mmax(sh2)
     g, keep = [], []
@@ -284,17 +299,12 @@ def refine_numerator(
         if low_band_share is not None and pb.low_band_hz is not None:
             sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
             add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)
-    if pb.plant_s0 is not None and (worst_cap is not None or peak_sensitivity_db is not None):
-        P = pb.plant_s0.shape[0]
-        betas = (pb.plant_beta, pb.plant_beta_harm) if pb.plant_beta is not None else (
-            np.zeros((P, pb.g.size)), np.zeros((P, pb.g_harm.size)))
-        for s0p, s0hp, wp, bp, bhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, *betas):
-            sp2, shp2, _, _, _ = _exact_parts(replace(pb, s0=s0p, s0_harm=s0hp, beta=bp, beta_harm=bhp), h, hh, hm)
-            if worst_cap is not None:
-                add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)),
-                    worst_cap * conv["pes_variance_worst"])
-            if peak_sensitivity_db is not None:
-                add(sp2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
+    for wp, sp2, shp2 in plant_parts:
+        if worst_cap is not None:
+            add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)),
+                worst_cap * conv["pes_variance_max"])
+        if peak_sensitivity_db is not None:
+            add(sp2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
     lo, hi = _bounds(order, r_max)
     xs, status, iters = _ipopt_generated(x, f_obj, ca.vertcat(*g), np.concatenate(keep), start.x, lo, hi,
                                             max_iter, warm=True)
@@ -305,7 +315,7 @@ def refine_numerator(
               "pzt_low_band_share": low_band_share}
 
     if worst_cap is not None and pb.plant_s0 is not None:
-        limits["pes_variance_worst"] = worst_cap * conv["pes_variance_worst"]
+        limits["pes_variance_max"] = worst_cap * conv["pes_variance_max"]
 
     def feasible(v: dict[str, float], num: IirNumerator) -> bool:
         ok = all(v.get(k, -np.inf) <= lim + 1e-6 * max(1.0, abs(lim)) for k, lim in limits.items() if lim is not None)

@@ -253,7 +253,8 @@ class RedesignSpec(_Strict):
     objective: Literal["pes_variance", "pes_variance_worst", "harmonic_attenuation"] = Field(
         "pes_variance",
         description="expected PES variance [track^2] (NRRO spectra + RRO harmonics) on the nominal plant, or its "
-        "largest value over the nominal and the worst_plants plants, or the largest |S| at the harmonics [-]",
+        "mean over the nominal and the worst_plants plants (exact (30) on each), or the largest |S| at the "
+        "harmonics [-]",
     )
     worst_plants: Annotated[int, Field(ge=1, le=54)] = Field(
         6, description="how many plants of the set, those worst for the baseline, the robust objective "
@@ -289,6 +290,10 @@ class RedesignSpec(_Strict):
     solve_approximation: bool = Field(
         True, description="also solve each loop under approximation (31), for the report's comparison with the exact "
         "(30) optimum (one more convex solve a loop)"
+    )
+    refine_loops: Annotated[list[Literal["vcm", "pzt"]], Field(min_length=1, max_length=2)] | None = Field(
+        None, description="which of the redesigned loops the refinement refines (default: all of loops); the others "
+        "keep their convex FIR numerators"
     )
     refine_order: Annotated[int, Field(ge=1, le=8)] = Field(
         4, description="order of G in the refined h = G(z) G(1/z), at most 8 [-]"
@@ -395,6 +400,8 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
         r = p.redesign
         if len(set(r.loops)) != len(r.loops):
             errors.append(("redesign.loops", f"each loop may appear once, got {r.loops}"))
+        if r.refine_loops is not None and not set(r.refine_loops) <= set(r.loops):
+            errors.append(("redesign.refine_loops", f"{r.refine_loops} is not a subset of loops {r.loops}"))
         for loop in r.loops:
             if getattr(p.design, f"{loop}_rdob") is None:
                 errors.append(("redesign.loops", f"redesigning the {loop} loop needs a [design.{loop}_rdob] to start from"))

@@ -28,6 +28,7 @@ from dualservo.studies import _margins, candidate_constraints, result_candidate,
 from validation.bounds import nrro_h2_limit
 from validation.disturbances import DisturbanceModel, nss_rro_sequence
 from validation.spectral import flutter_psd, variance_grid
+from validation.stability import design_digest
 from validation.study import CandidateEvaluation, disturbance_model, evaluate_candidate, make_disturbances
 
 __all__ = ["run_redesign", "prepare", "Prepared", "rro_harmonic_power", "nrro_weight", "convex_redesign"]
@@ -124,8 +125,16 @@ def prepare(built: Built) -> Prepared:
     responses = [(freqresp(a, f), None if b is None else freqresp(b, f)) for a, b in plants]
     extra = _peak_points(built.candidates[built.baseline_name], pv, pm, plants, responses, f)
     if extra.size:
-        f = np.unique(np.concatenate([f, extra]))
-        responses = [(freqresp(a, f), None if b is None else freqresp(b, f)) for a, b in plants]
+        f_all = np.unique(np.concatenate([f, extra]))
+        new = ~np.isin(f_all, f)  # only the added points are evaluated
+
+        def merged(sys, on_f):
+            out = np.empty(f_all.size, complex)
+            out[~new], out[new] = on_f, freqresp(sys, f_all[new])
+            return out
+        responses = [(merged(a, ra), None if b is None else merged(b, rb))
+                     for (a, b), (ra, rb) in zip(plants, responses)]
+        f = f_all
     return Prepared(f, k / (N * dt), power, nrro_weight(f, freqresp(pv, f), model, dt), pv, pm, plants, model,
                     limits, lim.get("mismatch_bound", r.mismatch_gamma) * (1 - BACK_OFF_REL),
                     None if r.vcm_mismatch_gamma is None else r.vcm_mismatch_gamma * (1 - BACK_OFF_REL),
@@ -242,7 +251,7 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
     at the current numerator (the design's own at the first pass), with the peak,
     waterbed and low-band cones inner approximations, so every pass is feasible for
     the exact constraints; passes stop when the exact objective improves by less than
-    0.1 % or after ``MAX_PASSES``. Raises ProblemError when a problem is infeasible
+    ``PASS_TOLERANCE`` or after ``MAX_PASSES``. Raises ProblemError when a problem is infeasible
     (naming the constraints), a solve is not optimal, or a pass breaks a limit.
     """
     r = built.problem.redesign
@@ -290,7 +299,7 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
                     stopped = (stopped + "; " if stopped else "") + (
                         f"pass {k + 1} ended {res.status}: its point was checked against every limit "
                         "on the exact sensitivity (30)")
-                improved = best is None or obj < best_obj * (1 - 1e-3)
+                improved = best is None or obj < best_obj * (1 - PASS_TOLERANCE)
                 if best is None or obj < best_obj:
                     best, best_obj, best_exact = res, obj, exact
                 if not improved:
@@ -304,6 +313,9 @@ def convex_redesign(built: Built, prep: Prepared, start: DualStageDesign, name: 
 
 
 MAX_PASSES = 6
+# relative improvement of the exact objective below which the passes stop (0.5 % of the
+# variance is 0.25 % of the 3 sigma; on the joint problem a third pass gained 0.001 %)
+PASS_TOLERANCE = 5e-3
 OBJECTIVE_KEY = {"pes_variance": "pes_variance", "pes_variance_worst": "pes_variance_worst",
                  "harmonic_attenuation": "harmonic_max_abs_s"}
 
@@ -332,14 +344,13 @@ def refine_design(built: Built, prep: Prepared, start: DualStageDesign, name: st
     r = built.problem.redesign
     design, out = start, []
     baseline = built.candidates[built.baseline_name]
-    for loop in r.loops:
+    for loop in (r.loops if r.refine_loops is None else [x for x in r.loops if x in r.refine_loops]):
         pb = loop_problem(built, prep, design, loop, reference=baseline)
         dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
         point = tuple(np.real(dob.q_filter.h_response(f, built.dt)) for f in (pb.f_hz, pb.f_harm, pb.f_mid))
         res = refine_numerator(
             pb, point, order=r.refine_order, r_max=r.refine_pole_radius,
-            objective="harmonic_attenuation" if r.objective == "harmonic_attenuation" else "pes_variance",
-            worst_cap=None if r.objective != "pes_variance_worst" else 1.0,
+            objective=r.objective,
             waterbed_db=prep.limits["waterbed_db"], peak_sensitivity_db=prep.limits["peak_sensitivity_db"],
             stroke_3sigma_track=prep.limits["stroke_3sigma_track"], stroke_peak_track=prep.limits["stroke_peak_track"],
             low_band_share=prep.limits["low_band_share"] if loop == "pzt" else None, max_iter=r.refine_max_iter,
@@ -400,7 +411,8 @@ def bode_integral(built: Built, prep: Prepared, design: DualStageDesign, baselin
     w = 2 * np.pi * f * dt
     pm = prep.pm if design.dual_stage else None
     ls = np.log(np.abs(LoopResponses(design, prep.pv, pm, f).sensitivity()))
-    lb = np.log(np.abs(LoopResponses(baseline, prep.pv, prep.pm if baseline.dual_stage else None, f).sensitivity()))
+    lb = ls if design is baseline else np.log(np.abs(
+        LoopResponses(baseline, prep.pv, prep.pm if baseline.dual_stage else None, f).sensitivity()))
     edges = (0.0,) + tuple(bands_hz) + (0.5 / dt,)
     moved = {}
     for lo, hi in zip(edges[:-1], edges[1:]):
@@ -454,11 +466,21 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         src = {"design": built.candidates[c.name], "convex": convex, "refined": refined}[c.source]
         designs[c.name] = src
         built.candidates[c.name] = src  # exports (filters.json, closed_loops.npz) see the redesigned filters
-    freq = {name: frequency_checks(built, prep, d, base) for name, d in designs.items()}
-    bode = {name: bode_integral(built, prep, d, base, (r.low_band_hz, 3600.0)) for name, d in designs.items()}
-    margins = _margins(built, cache)
+    # once a distinct design (a refined loop that fell back to its convex FIR is the
+    # convex design again)
+    checks: dict[str, tuple[dict, dict]] = {}
+    for d in designs.values():
+        key = design_digest(d)
+        if key not in checks:
+            checks[key] = (frequency_checks(built, prep, d, base), bode_integral(built, prep, d, base,
+                                                                                  (r.low_band_hz, 3600.0)))
+    freq = {name: checks[design_digest(d)][0] for name, d in designs.items()}
+    bode = {name: checks[design_digest(d)][1] for name, d in designs.items()}
     timings["design"] = time.perf_counter() - t0
     timings["convex"] = t_convex
+    t = time.perf_counter()
+    margins = _margins(built, cache)  # Table 2's figures for the report, not a design step
+    timings["margins"] = time.perf_counter() - t
     dist = make_disturbances(p.validation, built.dt, p.timing.sectors)
     t = time.perf_counter()
     evals: dict[str, CandidateEvaluation] = {}

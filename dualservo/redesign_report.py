@@ -62,7 +62,8 @@ def redesign_sections(built, prep, designs: dict, baseline: str, steps, refineme
                     "FIR taps", "start PES3σ [%TP]", "convex under (31) [%TP]", "convex, exact (30) [%TP]"], rows)
         page.text("Predicted PES3σ from the frequency responses and the benchmark spectra (NRRO) plus the RRO power "
                   "at every harmonic, on the nominal plant. The exact figures use the sensitivity (30); the "
-                  "sequential-convex passes keep every exact constraint satisfied.")
+                  "sequential-convex passes keep every exact constraint satisfied, and each minimises a majoriser "
+                  "of the exact objective that touches it where the pass starts, so no pass loses.")
         if record["refined"]:
             rows = [[x["loop"], x["order"], x["ipopt_status"], x["accepted"], x["start_feasible"],
                      x["numerator_used"], x["iterations"], x["solve_time_s"], 300 * np.sqrt(x["start_objective"]),
@@ -71,7 +72,9 @@ def redesign_sections(built, prep, designs: dict, baseline: str, steps, refineme
                         "iterations", "time [s]", "start (fit) [%TP]", "refined [%TP]", "convex FIR [%TP]"], rows)
             page.text("The refinement starts from a least-squares fit of |G|^2 to the convex numerator, scaled under "
                       "the mismatch cap; IPOPT's point is kept only when feasible and no worse than that start. When "
-                      "neither meets every limit, the loop keeps its convex FIR numerator.")
+                      "neither meets every limit, the loop keeps its convex FIR numerator. Under the objective "
+                      "pes_variance_worst the three PES3σ columns are of the mean predicted variance over the nominal "
+                      "and the robust plants.")
 
     def accounting(page: Page) -> None:
         page.heading("Waterbed accounting (Bode sensitivity integral)")

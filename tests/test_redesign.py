@@ -167,7 +167,8 @@ def test_redesign_schema_rejects_bad_values():
     for key, value, expect in (("refine_order", 9, "redesign.refine_order"),
                                ("grid_log_points", 10, "redesign.grid_log_points"),
                                ("mismatch_gamma", 1.5, "redesign.mismatch_gamma"),
-                               ("loops", ["vcm", "vcm"], "redesign.loops")):
+                               ("loops", ["vcm", "vcm"], "redesign.loops"),
+                               ("refine_loops", ["pzt"], "redesign.refine_loops")):
         data = _read_toml(path, (path.resolve(),))
         data["redesign"][key] = value
         with pytest.raises(ProblemError) as exc:
@@ -190,3 +191,51 @@ def test_robust_objective_does_not_worsen_the_worst_plants():
     assert step.problem.plant_s0.shape[0] == 3
     assert step.exact["pes_variance_worst"] <= step.baseline["pes_variance_worst"] * (1 + 1e-9)
     assert step.exact["pes_variance_max"] >= step.exact["pes_variance_worst"]
+
+
+@pytest.mark.parametrize("objective", ["pes_variance", "pes_variance_worst"])
+def test_an_exact_pass_is_a_majorise_minimise_step(objective):
+    # On the exact sensitivity (30) a pass minimises a majoriser of the objective that
+    # touches it at the linearisation point: p* >= the exact objective at the optimum,
+    # and p* <= the exact objective at the point (a feasible start), so no pass loses.
+    # The robust case runs on plants at gain 1.1, where |1 + beta h| moves the most.
+    path = ROOT / "problems" / "redesign_vcm_q.toml"
+    data = _read_toml(path, (path.resolve(),))
+    data["plant_set"] = {"variations": "ver2", "loop_gains": [1.1]}
+    data["redesign"].update({"grid_log_points": 300, "grid_points_per_harmonic": 3, "vcm_half_taps": 12,
+                             "objective": objective, "worst_plants": 2})
+    data["validation"]["revolutions"] = 10
+    b = build(parse_problem(data, str(path)), str(path))
+    prep = prepare(b)
+    base = b.candidates[b.baseline_name]
+    pb0 = loop_problem(b, prep, base, "vcm", reference=base)
+    q = base.vcm_dob.q_filter
+    at = tuple(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid))
+    pb = pb0.linearised_at(*at)
+    from design.convex import evaluate_h
+
+    start = evaluate_h(pb, *at, exact=True)[objective]
+    r = solve_rdob_q(pb, objective=objective, waterbed_db=1.0)
+    assert r.status == "optimal"
+    got = evaluate(pb, r.coefficients, exact=True)[objective]
+    assert r.objective >= got * (1 - 1e-6)
+    assert r.objective <= start * (1 + 1e-6)
+    assert got < start  # and it moved: the baseline's q0 is not the optimum
+
+
+def test_stroke_3sigma_limit_with_a_peak_limit_is_one_cone():
+    # With both stroke limits the 3-sigma limit is u <= s3 on the peak's epigraph
+    # variable; it must still hold at the returned point, and bind when tight.
+    b = _small(loops=("pzt",))
+    prep = prepare(b)
+    pb = loop_problem(b, prep, b.candidates[b.baseline_name], "pzt")
+    free = solve_rdob_q(pb, mismatch=True)
+    s3 = 0.98 * free.achieved["pzt_stroke_3sigma_track"]
+    speak = 10 * free.achieved["pzt_stroke_peak_track"]
+    r = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3, stroke_peak_track=speak)
+    assert r.achieved["pzt_stroke_3sigma_track"] == pytest.approx(s3, rel=1e-5)
+    assert r.achieved["pzt_stroke_peak_track"] <= speak
+    assert float(r.duals["pzt_stroke_3sigma"][0]) > 0
+    # the peak limit alone still counts the 3-sigma part of the peak
+    p_only = solve_rdob_q(pb, mismatch=True, stroke_peak_track=0.99 * free.achieved["pzt_stroke_peak_track"])
+    assert p_only.achieved["pzt_stroke_peak_track"] <= 0.99 * free.achieved["pzt_stroke_peak_track"] * (1 + 1e-5)
