@@ -116,31 +116,20 @@ class RdobDesignProblem:
     plant_beta: np.ndarray | None = None
     plant_beta_harm: np.ndarray | None = None
 
-    def plant_denominators(self, h: np.ndarray | None = None, hh: np.ndarray | None = None
-                           ) -> tuple[np.ndarray, np.ndarray]:
-        """``|1 + beta_p h|`` of the robust plants on the main and harmonic grids, at
-        ``h, hh`` (default: the linearisation point); ones under approximation (31)."""
+    def plant_denominators(self, h: np.ndarray, hh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``|1 + beta_p h|`` of the robust plants on the main and harmonic grids at
+        ``h, hh`` (ones without the plants' ``beta``)."""
         P = self.plant_s0.shape[0]
-        if h is None:
-            if self.at is None:
-                return np.ones((P, self.f_hz.size)), np.ones((P, self.f_harm.size))
-            h, hh = self.at[0], self.at[1]
         if self.plant_beta is None:
             return np.ones((P, self.f_hz.size)), np.ones((P, self.f_harm.size))
         return np.abs(1 + self.plant_beta * h), np.abs(1 + self.plant_beta_harm * hh)
 
     def plant_lower_bounds(self, h) -> list:
-        """Affine lower bounds ``Re(u_p* (1 + beta_p h))`` of the robust plants'
-        ``|1 + beta_p h|``, ``u_p`` the phase at the linearisation point (1 under (31))."""
-        P = self.plant_s0.shape[0]
+        """Affine lower bounds of the robust plants' ``|1 + beta_p h|``
+        (:func:`_tangent_bound`; 1 under (31))."""
         if self.at is None or self.plant_beta is None:
-            return [1.0] * P
-        out = []
-        for bp in self.plant_beta:
-            d0 = 1 + bp * self.at[0]
-            u = d0 / np.abs(d0)
-            out.append(np.real(np.conj(u)) + cp.multiply(np.real(np.conj(u) * bp), h))
-        return out
+            return [1.0] * self.plant_s0.shape[0]
+        return [_tangent_bound(bp, self.at[0], h)[1] for bp in self.plant_beta]
 
     def linearised_at(self, h: np.ndarray, hh: np.ndarray, hm: np.ndarray) -> RdobDesignProblem:
         """The problem posed on the exact sensitivity (30), linearised at the numerator
@@ -153,10 +142,16 @@ class RdobDesignProblem:
         of ``|1 + beta h|`` (constraints). Under (31): ``(1, 1)``."""
         if self.at is None:
             return 1.0, 1.0
-        beta = (self.beta, self.beta_harm, self.beta_mid)[grid]
-        d0 = 1 + beta * self.at[grid]
-        u = d0 / np.abs(d0)
-        return np.abs(d0), np.real(np.conj(u)) + cp.multiply(np.real(np.conj(u) * beta), h)
+        return _tangent_bound((self.beta, self.beta_harm, self.beta_mid)[grid], self.at[grid], h)
+
+
+def _tangent_bound(beta: np.ndarray, h0: np.ndarray, h):
+    """``(|d0|, Re(u* (1 + beta h)))`` with ``d0 = 1 + beta h0``, ``u = d0 / |d0|``: the
+    magnitude at ``h0`` and the affine function of ``h`` below ``|1 + beta h|``
+    everywhere (``Re(u* z) <= |z|`` for ``|u| = 1``), equal to it at ``h0``."""
+    d0 = 1 + beta * h0
+    u = d0 / np.abs(d0)
+    return np.abs(d0), np.real(np.conj(u)) + cp.multiply(np.real(np.conj(u) * beta), h)
 
 
 @dataclass(frozen=True)
@@ -251,8 +246,7 @@ def solve_rdob_q(
 def _plant_variances(pb: RdobDesignProblem, s, sh, h, hh, *, exact: bool) -> dict[str, float]:
     """Predicted PES variance on the nominal and the robust plants: their mean (the
     ``pes_variance_worst`` objective) and their largest."""
-    den, den_h = pb.plant_denominators(h, hh) if exact else pb.plant_denominators(np.zeros_like(h),
-                                                                                   np.zeros_like(hh))
+    den, den_h = pb.plant_denominators(h, hh) if exact else pb.plant_denominators(0 * h, 0 * hh)
     v = [float(np.sum(pb.weight * np.abs(s) ** 2) + np.sum(pb.p_harm * np.abs(sh) ** 2))]
     peak = 0.0
     for s0p, s0hp, wp, dp, dhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, den, den_h):
@@ -338,7 +332,7 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     # so these cones are an inner (safe) approximation.
     den, low = pb._denominator(0, h)
     den_h, _ = pb._denominator(1, hh)
-    den_m, low_m = pb._denominator(2, hm)
+    _, low_m = pb._denominator(2, hm)
     re, im = _affine(pb.g, h)
     s0r, s0i = pb.s0.real, pb.s0.imag
     # S = s0 (1 - g h): Re/Im

@@ -84,7 +84,6 @@ class LoopResponses:
         return -self.pm * cm * self.sensitivity(cv, cm)
 
 
-
 def _g(dob: DisturbanceObserver, f: np.ndarray, dt: float) -> np.ndarray:
     q = dob.q_filter
     w = 2 * np.pi * f * dt

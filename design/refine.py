@@ -77,6 +77,11 @@ class RefineResult:
     achieved: dict[str, float]
     start_achieved: dict[str, float]
 
+    @property
+    def feasible(self) -> bool:
+        """The returned numerator (IPOPT's point or the start) meets every limit."""
+        return self.accepted or self.start_feasible
+
 
 CAP_TOL = 5e-4  # relative, inside the pipeline's back-off of the mismatch bound
 
@@ -234,13 +239,8 @@ def refine_numerator(
     stroke_peak_track: float | None = None,
     low_band_share: float | None = None,
     max_iter: int = 300,
-    worst_cap: float | None = None,
 ) -> RefineResult:
-    """Refine to ``|G|^2`` of order ``order`` (see the module docstring).
-
-    ``worst_cap``: with the problem's robust plants, also keep their largest predicted
-    PES variance (exact (30) on each) within ``worst_cap`` times the convex optimum's.
-    """
+    """Refine to ``|G|^2`` of order ``order`` (see the module docstring)."""
     t0 = time.perf_counter()
     conv = evaluate_h(pb, *h_convex, exact=True)
     start = fit_numerator(pb, h_convex[0], order, r_max)
@@ -256,9 +256,10 @@ def refine_numerator(
     x = ca.SX.sym("x", start.x.size)
     h, hh, hm = (_h_expr(x, order, 2 * np.pi * f * pb.dt) for f in grids)
     s2, sh2, sm2, t2, th2 = _exact_parts(pb, h, hh, hm)
-    # each robust plant's |S|^2 on the grid and at the harmonics, exact (30)
+    # each robust plant's |S|^2 on the grid and at the harmonics, exact (30), where the
+    # objective or the peak limit needs them
     plant_parts = []
-    if pb.plant_s0 is not None:
+    if pb.plant_s0 is not None and (objective == "pes_variance_worst" or peak_sensitivity_db is not None):
         P = pb.plant_s0.shape[0]
         betas = (pb.plant_beta, pb.plant_beta_harm) if pb.plant_beta is not None else (
             np.zeros((P, pb.g.size)), np.zeros((P, pb.g_harm.size)))
@@ -299,11 +300,8 @@ def refine_numerator(
         if low_band_share is not None and pb.low_band_hz is not None:
             sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
             add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)
-    for wp, sp2, shp2 in plant_parts:
-        if worst_cap is not None:
-            add(ca.vertcat(ca.dot(_dm(wp), sp2) + ca.dot(_dm(pb.p_harm), shp2)),
-                worst_cap * conv["pes_variance_max"])
-        if peak_sensitivity_db is not None:
+    if peak_sensitivity_db is not None:
+        for _, sp2, _ in plant_parts:
             add(sp2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
     lo, hi = _bounds(order, r_max)
     xs, status, iters = _ipopt_generated(x, f_obj, ca.vertcat(*g), np.concatenate(keep), start.x, lo, hi,
@@ -313,9 +311,6 @@ def refine_numerator(
     limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
               "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
               "pzt_low_band_share": low_band_share}
-
-    if worst_cap is not None and pb.plant_s0 is not None:
-        limits["pes_variance_max"] = worst_cap * conv["pes_variance_max"]
 
     def feasible(v: dict[str, float], num: IirNumerator) -> bool:
         ok = all(v.get(k, -np.inf) <= lim + 1e-6 * max(1.0, abs(lim)) for k, lim in limits.items() if lim is not None)

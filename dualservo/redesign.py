@@ -356,7 +356,7 @@ def refine_design(built: Built, prep: Prepared, start: DualStageDesign, name: st
             low_band_share=prep.limits["low_band_share"] if loop == "pzt" else None, max_iter=r.refine_max_iter,
         )
         out.append((loop, res, pb))
-        if not (res.accepted or res.start_feasible):
+        if not res.feasible:
             # Neither IPOPT's point nor its start meets every limit: the loop keeps its
             # convex FIR numerator (feasible by construction); the record says so.
             design = replace(design, name=name)
@@ -468,14 +468,14 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         built.candidates[c.name] = src  # exports (filters.json, closed_loops.npz) see the redesigned filters
     # once a distinct design (a refined loop that fell back to its convex FIR is the
     # convex design again)
+    digests = {name: design_digest(d) for name, d in designs.items()}
     checks: dict[str, tuple[dict, dict]] = {}
-    for d in designs.values():
-        key = design_digest(d)
-        if key not in checks:
-            checks[key] = (frequency_checks(built, prep, d, base), bode_integral(built, prep, d, base,
-                                                                                  (r.low_band_hz, 3600.0)))
-    freq = {name: checks[design_digest(d)][0] for name, d in designs.items()}
-    bode = {name: checks[design_digest(d)][1] for name, d in designs.items()}
+    for name, d in designs.items():
+        if digests[name] not in checks:
+            checks[digests[name]] = (frequency_checks(built, prep, d, base),
+                                     bode_integral(built, prep, d, base, (r.low_band_hz, 3600.0)))
+    freq = {name: checks[key][0] for name, key in digests.items()}
+    bode = {name: checks[key][1] for name, key in digests.items()}
     timings["design"] = time.perf_counter() - t0
     timings["convex"] = t_convex
     t = time.perf_counter()
@@ -544,8 +544,7 @@ def _refine_record(loop: str, res) -> dict:
     return {
         "loop": loop, "order": res.numerator.order, "ipopt_status": res.status, "accepted": res.accepted,
         "start_feasible": res.start_feasible,
-        "numerator_used": ("refined IIR" if (res.accepted or res.start_feasible)
-                           else "convex FIR (no feasible IIR found)"),
+        "numerator_used": "refined IIR" if res.feasible else "convex FIR (no feasible IIR found)",
         "iterations": res.iterations, "solve_time_s": res.solve_time_s, "objective": res.objective,
         "start_objective": res.start_objective, "convex_objective": res.convex_objective,
         "sos": res.numerator.sos.tolist(), "achieved": res.achieved,

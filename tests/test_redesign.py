@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from design.convex import cosine_basis, evaluate, solve_rdob_q
+from design.convex import cosine_basis, evaluate, evaluate_h, solve_rdob_q
 from design.plants import discretize
 from dualservo.build import build
 from dualservo.problem import ProblemError, _read_toml, parse_problem
@@ -212,8 +212,6 @@ def test_an_exact_pass_is_a_majorise_minimise_step(objective):
     q = base.vcm_dob.q_filter
     at = tuple(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid))
     pb = pb0.linearised_at(*at)
-    from design.convex import evaluate_h
-
     start = evaluate_h(pb, *at, exact=True)[objective]
     r = solve_rdob_q(pb, objective=objective, waterbed_db=1.0)
     assert r.status == "optimal"

@@ -5,9 +5,11 @@ constraints."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+from joblib import Parallel, delayed
+from threadpoolctl import threadpool_limits
 
 from design.dualstage import DualStageDesign
 from design.plants import PlantCase, discretize
@@ -149,17 +151,14 @@ def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed:
               nominal_first: bool) -> dict:
     """One disturbance realisation on the given (stable) cases: worst metrics, and the
     nominal ones when ``cases[0]`` is the nominal plant."""
-    from dataclasses import replace
-
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(1):
         dist = generate(replace(disturbance_model(spec), seed=seed), dt, spec.revolutions * period, period=period)
         sim = simulate(design, list(cases), dist, period=period, stroke_limit_track=spec.stroke_limit_track,
                        saturate=spec.saturate, record=0, chunks=1)
-    ms = [m for m, div in zip(case_metrics(sim), sim.diverged) if not div]
+    metrics = case_metrics(sim)
+    ms = [m for m, div in zip(metrics, sim.diverged) if not div]
     nominal = nominal_first and not sim.diverged[0]
-    return {"seed": seed, "nominal": case_metrics(sim)[0].as_dict() if nominal else None,
+    return {"seed": seed, "nominal": metrics[0].as_dict() if nominal else None,
             "worst_case": worst_case(ms).as_dict() if ms else None, "diverged": int(np.sum(sim.diverged))}
 
 
@@ -167,8 +166,6 @@ def seed_sweep(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[Pl
                period: int, *, jobs: int = 1) -> list[dict]:
     """The candidate on further disturbance seeds (``validation.extra_seeds``), on the
     cases it is stable on; one joblib task per seed, so a Dask executor spreads them."""
-    from joblib import Parallel, delayed
-
     stable = tuple(c for c, s in zip(cases, ev.stability) if s.stable)
     if not stable or not spec.extra_seeds:
         return []
