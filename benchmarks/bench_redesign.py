@@ -11,11 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from design.convex import SOLVER_OPTIONS, cosine_basis, solve_rdob_q
+from design.convex import SOLVER_OPTIONS, QLimits, cosine_basis, solve_rdob_q
+from design.passes import loop_problem
 from design.refine import refine_numerator
 from dualservo.build import build
 from dualservo.problem import _read_toml, parse_problem
-from dualservo.redesign import loop_problem, prepare
+from dualservo.redesign import redesign_inputs, redesign_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,8 +27,7 @@ def instance(n_log: int, per_harmonic: int, half_taps: int):
     data["redesign"].update({"grid_log_points": n_log, "grid_points_per_harmonic": per_harmonic,
                              "vcm_half_taps": half_taps})
     b = build(parse_problem(data, str(path)), str(path))
-    prep = prepare(b)
-    return b, prep, loop_problem(b, prep, b.candidates[b.baseline_name], "vcm")
+    return b, loop_problem(redesign_inputs(b), redesign_settings(b.problem), b.candidates[b.baseline_name], "vcm")
 
 
 def main() -> None:
@@ -36,22 +36,22 @@ def main() -> None:
     print(f"{'grid points':>11} {'FIR taps':>8} {'variables':>9} {'solve [s]':>9} {'wall [s]':>8} {'iters':>5} status")
     for n_log, per in ((300, 3), (1200, 9), (3000, 15)):
         for K in (8, 24, 48):
-            b, prep, pb = instance(n_log, per, K)
+            b, pb = instance(n_log, per, K)
             t = time.perf_counter()
-            r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=36.0, stroke_3sigma_track=0.197,
-                             stroke_peak_track=0.197, allow_inaccurate=True)
+            r = solve_rdob_q(pb, QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=36.0,
+                                         pzt_stroke_3sigma_pct=19.7, pzt_stroke_peak_pct=19.7), allow_inaccurate=True)
             wall = time.perf_counter() - t
             print(f"{pb.f_hz.size:>11} {2 * K + 1:>8} {K + 1:>9} {r.solve_time_s:>9.3f} {wall:>8.2f} {r.iterations:>5} "
                   f"{r.status}")
     print()
     print("CasADi/IPOPT refinement (limited-memory Hessian) on the 1200-point grid, from the 49-tap convex optimum")
     print(f"{'order of G':>10} {'wall [s]':>8} {'iters':>5} {'status':>28} {'kept':>5}")
-    b, prep, pb = instance(1200, 9, 24)
-    r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=36.0, allow_inaccurate=True)
+    b, pb = instance(1200, 9, 24)
+    lim = QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=36.0)
+    r = solve_rdob_q(pb, lim, allow_inaccurate=True)
     point = tuple(cosine_basis(f, b.dt, pb.n_taps) @ r.coefficients for f in (pb.f_hz, pb.f_harm, pb.f_mid))
     for order in (2, 4, 6, 8):
-        res = refine_numerator(pb, point, order=order, r_max=0.9, waterbed_db=1.0, peak_sensitivity_db=36.0,
-                               max_iter=150)
+        res = refine_numerator(pb, point, order=order, r_max=0.9, limits=lim, max_iter=150)
         print(f"{order:>10} {res.solve_time_s:>8.2f} {res.iterations:>5} {res.status:>28} {str(res.accepted):>5}")
     print(f"\nPES3σ predicted [%TP]: convex {300 * np.sqrt(r.achieved['pes_variance']):.3f}")
     print()
@@ -64,12 +64,12 @@ def joint_ldl() -> None:
     path = ROOT / "problems" / "redesign_joint.toml"
     data = _read_toml(path, (path.resolve(),))
     b = build(parse_problem(data, str(path)), str(path))
-    prep = prepare(b)
+    prep = redesign_inputs(b)
     base = b.candidates[b.baseline_name]
-    pb0 = loop_problem(b, prep, base, "pzt", reference=base)
+    pb0 = loop_problem(prep, redesign_settings(b.problem), base, "pzt", reference=base)
     q = base.pzt_dob.q_filter
     pb = pb0.linearised_at(*(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid)))
-    lim = prep.limits
+    lim = prep.limits_for("pzt")
     print(f"Clarabel on redesign_joint's PZT problem ({2 * pb.n_taps + 1} taps, {pb.f_hz.size} points, "
           "objective pes_variance_worst)")
     print(f"{'settings':>44} {'solve [s]':>9} {'iters':>5} {'objective':>14} status")
@@ -77,10 +77,7 @@ def joint_ldl() -> None:
     for label, opts in (("defaults (qdldl, <= 10 refinement steps)", {}),
                         ("SOLVER_OPTIONS " + str(SOLVER_OPTIONS["CLARABEL"]["direct_solve_method"]),
                          SOLVER_OPTIONS["CLARABEL"])):
-        r = solve_rdob_q(pb, objective="pes_variance_worst", waterbed_db=lim["waterbed_db"],
-                         peak_sensitivity_db=lim["peak_sensitivity_db"], stroke_3sigma_track=lim["stroke_3sigma_track"],
-                         stroke_peak_track=lim["stroke_peak_track"], low_band_share=lim["low_band_share"],
-                         allow_inaccurate=True, solver_options=opts)
+        r = solve_rdob_q(pb, lim, objective="pes_variance_worst", allow_inaccurate=True, solver_options=opts)
         got[label] = r
         print(f"{label:>44} {r.solve_time_s:>9.2f} {r.iterations:>5} {r.objective:>14.10e} {r.status}")
     a, c = got.values()

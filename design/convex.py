@@ -38,8 +38,59 @@ import numpy as np
 
 from design.errors import InfeasibleError, SolverError
 
-__all__ = ["RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosine_basis", "fir_from_coefficients", "evaluate",
-           "evaluate_h"]
+__all__ = ["QLimits", "RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosine_basis", "fir_from_coefficients",
+           "evaluate", "evaluate_h"]
+
+
+@dataclass(frozen=True)
+class QLimits:
+    """Upper limits of a Q-filter problem, each named as CONTRACT names the constraint
+    with its unit in the name (None: not imposed).
+
+    The ``mismatch_bound`` of (30) is not here: it is part of the problem itself
+    (:attr:`RdobDesignProblem.h_bound`, assembled with its ``gamma``).
+
+    Attributes
+    ----------
+    waterbed_amplification_db : float or None
+        ``max 20 log10 |S / S_base|`` midway between harmonics [dB].
+    peak_sensitivity_db : float or None
+        ``max 20 log10 |S|`` on the grid, nominal and robust plants [dB].
+    pzt_stroke_3sigma_pct, pzt_stroke_peak_pct : float or None
+        Predicted PZT displacement: 3 sigma, and RRO peak plus 3 sigma [%TP].
+    pzt_low_band_share : float or None
+        ``max |T_ym| / |1 - S_base|`` below the problem's ``low_band_hz`` [-].
+    """
+
+    waterbed_amplification_db: float | None = None
+    peak_sensitivity_db: float | None = None
+    pzt_stroke_3sigma_pct: float | None = None
+    pzt_stroke_peak_pct: float | None = None
+    pzt_low_band_share: float | None = None
+
+    def items(self) -> list[tuple[str, float]]:
+        """``(name, limit)`` of the limits imposed."""
+        return [(k, v) for k, v in vars(self).items() if v is not None]
+
+    def without(self, name: str) -> QLimits:
+        """The same limits with ``name`` dropped."""
+        return replace(self, **{name: None})
+
+    def broken(self, values: dict[str, float], tol: float) -> list[str]:
+        """Names of the limits that ``values`` (keyed alike) exceed by more than ``tol``
+        times ``max(1, |limit|)``, both taken in the problem's own units (track for the
+        stroke limits, whose names say %TP)."""
+        out = []
+        for name, lim in self.items():
+            scale = 100.0 if name.endswith("_pct") else 1.0
+            if name in values and values[name] > lim + tol * scale * max(1.0, abs(lim) / scale):
+                out.append(name)
+        return out
+
+
+def _track(pct: float | None) -> float | None:
+    """%TP to track (the unit of the problem's responses)."""
+    return None if pct is None else pct / 100
 
 
 def cosine_basis(f_hz: np.ndarray, dt: float, n_taps: int) -> np.ndarray:
@@ -165,7 +216,7 @@ class ConvexResult:
     solver: str
     solve_time_s: float
     iterations: int | None
-    limits: dict[str, float]
+    limits: QLimits
     achieved: dict[str, float]
     duals: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -185,27 +236,23 @@ def _affine(g: np.ndarray, h):
 
 def solve_rdob_q(
     pb: RdobDesignProblem,
+    limits: QLimits | None = None,
     *,
     objective: Literal["pes_variance", "pes_variance_worst", "harmonic_attenuation"] = "pes_variance",
-    waterbed_db: float | None = None,
-    peak_sensitivity_db: float | None = None,
-    mismatch: bool = True,
-    stroke_3sigma_track: float | None = None,
-    stroke_peak_track: float | None = None,
-    low_band_share: float | None = None,
     solver: str = "CLARABEL",
     verbose: bool = False,
     allow_inaccurate: bool = False,
     solver_options: dict | None = None,
 ) -> ConvexResult:
-    """Solve the SOCP; raise :class:`InfeasibleError` naming the constraint groups
-    that make it infeasible, :class:`SolverError` on any other non-optimal status.
+    """Solve the SOCP under ``limits`` (and the problem's own mismatch bound ``h_bound``);
+    raise :class:`InfeasibleError` naming the constraint groups that make it infeasible,
+    :class:`SolverError` on any other non-optimal status.
 
     ``allow_inaccurate``: return an ``optimal_inaccurate`` end (its ``status`` says so)
     for the caller to verify, instead of raising. ``solver_options``: passed to the
     solver (default :data:`SOLVER_OPTIONS` for it)."""
-    groups = _build(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
-                    stroke_peak_track, low_band_share)
+    limits = QLimits() if limits is None else limits
+    groups = _build(pb, objective, limits)
     c, obj, cons = groups["_c"], groups["_objective"], groups["_constraints"]
     # Scale the objective to about 1 at h = 0 (the variances are ~1e-3 track^2); the
     # objective and the duals are reported unscaled.
@@ -219,27 +266,21 @@ def solve_rdob_q(
     except cp.error.SolverError as exc:
         # A numerical failure is often a feasible set that is empty or has no interior:
         # name the constraint groups whose removal alone lets the solve succeed.
-        names = _culprits(pb, objective, waterbed_db, peak_sensitivity_db, mismatch, stroke_3sigma_track,
-                          stroke_peak_track, low_band_share, solver, strict=True)
+        names = _culprits(pb, objective, limits, solver, strict=True)
         hint = f" (it succeeds without: {', '.join(names)}; the limits leave little or no room)" if names else ""
         raise SolverError(f"{solver} failed on the Q-filter problem{hint}: {exc}", "solver_error") from exc
     if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         raise InfeasibleError(
-            "the Q-filter problem is infeasible", _culprits(pb, objective, waterbed_db, peak_sensitivity_db, mismatch,
-                                                            stroke_3sigma_track, stroke_peak_track, low_band_share, solver)
+            "the Q-filter problem is infeasible", _culprits(pb, objective, limits, solver)
         )
     if prob.status != cp.OPTIMAL and not (allow_inaccurate and prob.status == cp.OPTIMAL_INACCURATE):
         raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
     cv = np.asarray(c.value, float)
     stats = prob.solver_stats
     duals = {name: np.concatenate([_flat(x.dual_value) for x in v]) / scale for name, v in cons.items() if v}
-    limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
-              "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
-              "pzt_low_band_share": low_band_share}
     return ConvexResult(
         cv, fir_from_coefficients(cv), float(prob.value) / scale, prob.status, solver,
-        float(stats.solve_time or 0.0), stats.num_iters, {k: v for k, v in limits.items() if v is not None},
-        evaluate(pb, cv), duals,
+        float(stats.solve_time or 0.0), stats.num_iters, limits, evaluate(pb, cv), duals,
     )
 
 
@@ -313,7 +354,10 @@ def _majorised(pb, k: float, sr, si, shr, shi, h, hh, objective: str):
     return total / (k * len(rows)), cones
 
 
-def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
+def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
+    waterbed_db, peak_db = limits.waterbed_amplification_db, limits.peak_sensitivity_db
+    s3, speak = _track(limits.pzt_stroke_3sigma_pct), _track(limits.pzt_stroke_peak_pct)
+    share = limits.pzt_low_band_share
     B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
     c = cp.Variable(pb.n_taps + 1, name="c")
     Bh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps)
@@ -392,8 +436,8 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
                 spi = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
                 cons["peak_sensitivity_db"].append(cp.SOC(cp.multiply(lim, low_p) if pb.at is not None else lim,
                                                           cp.vstack([spr, spi]), axis=0))
-    if mismatch:
-        # Only where the bound bites: with 0 <= h <= 1 a bound above 1 is implied, and
+    if np.any(np.isfinite(pb.h_bound)):
+        # The mismatch bound of (30), only where the bound bites: with 0 <= h <= 1 a bound above 1 is implied, and
         # the huge bounds where the mismatch vanishes would spoil the conditioning.
         finite = pb.h_bound < (1.0 if pb.nonnegative else np.inf)
         if np.any(finite):
@@ -429,23 +473,19 @@ def _build(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share):
     return {"_c": c, "_objective": obj, "_constraints": cons, "_definitions": definitions}
 
 
-def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, solver, *,
+def _culprits(pb: RdobDesignProblem, objective: str, limits: QLimits, solver: str, *,
               strict: bool = False) -> tuple[str, ...]:
     """Constraint groups whose removal alone makes the problem feasible (``strict``:
     only those, possibly none; otherwise all groups when no single one does)."""
-    options = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_db,
-               "mismatch_bound": mismatch or None, "pzt_stroke_3sigma_pct": s3, "pzt_stroke_peak_pct": speak,
-               "pzt_low_band_share": share}
+    options = [name for name, _ in limits.items()]
+    if np.any(np.isfinite(pb.h_bound)):
+        options.append("mismatch_bound")
     names = []
-    for drop, val in options.items():
-        if val is None:
-            continue
-        args = dict(waterbed_db=waterbed_db, peak_db=peak_db, mismatch=mismatch, s3=s3, speak=speak, share=share)
-        key = {"waterbed_amplification_db": "waterbed_db", "peak_sensitivity_db": "peak_db", "mismatch_bound": "mismatch",
-               "pzt_stroke_3sigma_pct": "s3", "pzt_stroke_peak_pct": "speak", "pzt_low_band_share": "share"}[drop]
-        args[key] = False if key == "mismatch" else None
-        g = _build(pb, objective, args["waterbed_db"], args["peak_db"], args["mismatch"], args["s3"], args["speak"],
-                   args["share"])
+    for drop in options:
+        if drop == "mismatch_bound":
+            g = _build(replace(pb, h_bound=np.full(pb.h_bound.shape, np.inf)), objective, limits)
+        else:
+            g = _build(pb, objective, limits.without(drop))
         prob = cp.Problem(cp.Minimize(g["_objective"]), g["_definitions"] + [x for v in g["_constraints"].values() for x in v])
         try:
             prob.solve(solver=solver)
@@ -455,7 +495,7 @@ def _culprits(pb, objective, waterbed_db, peak_db, mismatch, s3, speak, share, s
             names.append(drop)
     if strict:
         return tuple(names)
-    return tuple(names) or tuple(k for k, v in options.items() if v is not None)
+    return tuple(names) or tuple(options)
 
 
 def evaluate(pb: RdobDesignProblem, c: np.ndarray, *, exact: bool = False) -> dict[str, float]:
@@ -493,7 +533,8 @@ def evaluate_h(pb: RdobDesignProblem, h: np.ndarray, hh: np.ndarray, hm: np.ndar
         if pb.low_band_hz is not None:
             sel = pb.f_hz <= pb.low_band_hz
             out["pzt_low_band_share"] = float(np.max(np.abs(y[sel]) / np.abs(pb.one_minus_s_base[sel])))
-        out["pzt_stroke_3sigma_track"] = float(3 * np.sqrt(np.sum(pb.weight * np.abs(y) ** 2)))
-        out["pzt_stroke_rro_peak_track"] = float(np.sum(np.sqrt(2 * pb.p_harm) * np.abs(yh)))
-        out["pzt_stroke_peak_track"] = out["pzt_stroke_rro_peak_track"] + out["pzt_stroke_3sigma_track"]
+        # in %TP, as CONTRACT names the stroke constraints
+        out["pzt_stroke_3sigma_pct"] = float(300 * np.sqrt(np.sum(pb.weight * np.abs(y) ** 2)))
+        out["pzt_stroke_rro_peak_pct"] = float(100 * np.sum(np.sqrt(2 * pb.p_harm) * np.abs(yh)))
+        out["pzt_stroke_peak_pct"] = out["pzt_stroke_rro_peak_pct"] + out["pzt_stroke_3sigma_pct"]
     return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import control
 import numpy as np
@@ -80,6 +81,12 @@ class DualStageDesign:
     @property
     def dual_stage(self) -> bool:
         return self.pzt is not None
+
+    def dob(self, loop: Literal["vcm", "pzt"]) -> DisturbanceObserver | None:
+        """The RDOB of ``loop`` (``"vcm"``: Figs. 12-13, ``"pzt"``: Fig. 14), or None."""
+        if loop not in ("vcm", "pzt"):
+            raise ValueError(f"loop must be 'vcm' or 'pzt', got {loop!r}")
+        return self.vcm_dob if loop == "vcm" else self.pzt_dob
 
     def bare_controller(self, which: str) -> control.StateSpace:
         """``C_v`` or ``C_m`` without RDOB, built once."""

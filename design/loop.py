@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DecoupledSensitivity", "decoupled_sensitivity", "dual_stage_open_loop"]
+__all__ = ["DecoupledSensitivity", "decoupled_sensitivity", "dual_stage_open_loop", "sensitivity"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,22 @@ def dual_stage_open_loop(
     return cv * pv + cv * pv * pm_hat * cm + cm * pm
 
 
+def sensitivity(
+    cv: np.ndarray,
+    pv: np.ndarray,
+    cm: np.ndarray | None = None,
+    pm: np.ndarray | None = None,
+    pm_hat: np.ndarray | None = None,
+) -> np.ndarray:
+    """Eq. (8), ``1 / ((1 + C_v P_v)(1 + C_m P_m) + C_v P_v C_m (P_m_hat - P_m))``, from
+    the frequency responses (all of one shape); single stage (``cm`` None):
+    ``1 / (1 + C_v P_v)``."""
+    lv = cv * pv
+    if cm is None:
+        return 1 / (1 + lv)
+    return 1 / ((1 + lv) * (1 + cm * pm) + lv * cm * (pm_hat - pm))
+
+
 def decoupled_sensitivity(
     f_hz: np.ndarray,
     cv: np.ndarray,
@@ -63,6 +79,6 @@ def decoupled_sensitivity(
     """Eq. (8) and its product approximation from the loops' frequency responses."""
     lv, lm = cv * pv, cm * pm
     mismatch = lv * cm * (pm_hat - pm)
-    exact = 1.0 / ((1 + lv) * (1 + lm) + mismatch)
+    exact = sensitivity(cv, pv, cm, pm, pm_hat)
     sv, sm = 1.0 / (1 + lv), 1.0 / (1 + lm)
     return DecoupledSensitivity(np.asarray(f_hz, float), exact, sv * sm, sv, sm, mismatch)

@@ -29,6 +29,7 @@ __all__ = [
     "PeakSearch",
     "dc_gain",
     "spectral_radius",
+    "db",
 ]
 
 def as_ss(sys: control.StateSpace | control.TransferFunction | float, dt: float) -> control.StateSpace:
@@ -211,3 +212,9 @@ def spectral_radius(A: ArrayLike) -> float:
     if A.size == 0:
         return 0.0
     return float(np.max(np.abs(sla.eigvals(A, check_finite=False, overwrite_a=True))))
+
+
+def db(x: ArrayLike) -> NDArray[np.float64]:
+    """``20 log10 |x|`` [dB], with ``|x|`` floored at 1e-300 so that an exact zero
+    gives -6000 dB rather than -inf."""
+    return 20 * np.log10(np.maximum(np.abs(np.asarray(x)), 1e-300))

@@ -24,6 +24,7 @@ import scipy.signal as sig
 
 from design.errors import DesignError
 from design.filters import ZeroPhaseFilter
+from design.grids import comb_grid
 from design.lti import freqresp, gain, pure_delay
 
 __all__ = [
@@ -275,12 +276,7 @@ class DisturbanceObserver:
     def grid_hz(self, dt: float, *, per_harmonic: int = 16) -> np.ndarray:
         """Frequencies resolving the comb of ``1 - z^-m Q``: +-6 pole bandwidths around
         every harmonic ``k / (N dt)`` up to Nyquist."""
-        N = self.q_filter.period
-        harmonics = np.arange(0, N // 2 + 1) / (N * dt)
-        bw = max(1 - self.q_filter.alpha, 1e-4) / (2 * np.pi * dt)
-        offs = np.linspace(-6, 6, per_harmonic) * bw
-        f = (harmonics[:, None] + offs[None, :]).ravel()
-        return f[(f > 0) & (f <= 0.5 / dt)]
+        return comb_grid(dt, self.q_filter.period, self.q_filter.alpha, per_harmonic=per_harmonic)
 
     def equivalent_controller(self, controller: control.StateSpace) -> control.StateSpace:
         """Eq. (29) / (34) in state space, ``C_eq = (C + Q P_n^-1) / (1 - z^-m Q)``.

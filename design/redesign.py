@@ -14,20 +14,12 @@ import numpy as np
 from design.convex import RdobDesignProblem, fir_from_coefficients
 from design.dualstage import DualStageDesign
 from design.filters import ZeroPhaseFilter
+from design.grids import midway_grid
+from design.loop import sensitivity
 from design.lti import freqresp
 from design.rdob import DisturbanceObserver
 
-__all__ = ["LoopResponses", "rdob_problem", "with_numerator", "harmonic_grid"]
-
-
-def harmonic_grid(dt: float, period: int, *, n_log: int = 1200, per_harmonic: int = 9, halfwidth_hz: float = 6.0) -> np.ndarray:
-    """Log-spaced points plus dense points around every harmonic ``k/(N dt)`` up to
-    Nyquist; about ``n_log + 110 per_harmonic`` points (>= 2000 by default)."""
-    nyq = 0.5 / dt
-    h = np.arange(1, period // 2 + 1) / (period * dt)
-    off = np.linspace(-halfwidth_hz, halfwidth_hz, per_harmonic)
-    f = np.concatenate([np.logspace(0, np.log10(nyq), n_log), (h[:, None] + off[None, :]).ravel()])
-    return np.unique(f[(f > 0) & (f < nyq)])
+__all__ = ["LoopResponses", "rdob_problem", "with_numerator"]
 
 
 class LoopResponses:
@@ -70,11 +62,9 @@ class LoopResponses:
     def sensitivity(self, cv: np.ndarray | None = None, cm: np.ndarray | None = None) -> np.ndarray:
         """Eq. (8) with the given (or the design's) controllers."""
         cv = self.cv if cv is None else cv
-        lv = cv * self.pv
         if not self.dual:
-            return 1 / (1 + lv)
-        cm = self.cm if cm is None else cm
-        return 1 / ((1 + lv) * (1 + cm * self.pm) + lv * cm * (self.pmh - self.pm))
+            return sensitivity(cv, self.pv)
+        return sensitivity(cv, self.pv, self.cm if cm is None else cm, self.pm, self.pmh)
 
     def pzt_displacement(self, cv: np.ndarray | None = None, cm: np.ndarray | None = None) -> np.ndarray:
         """``T_ym = -P_m C_m S`` per unit output disturbance."""
@@ -118,7 +108,7 @@ def rdob_problem(
     the robust objective bounds (their ``S_0`` on the grid and at the harmonics).
     """
     dt = design.dt
-    dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
+    dob = design.dob(loop)
     if dob is None:
         raise ValueError(f"the design has no RDOB on the {loop} loop to redesign")
     q = dob.q_filter
@@ -126,8 +116,7 @@ def rdob_problem(
 
     N = q.period
     f = nominal.f
-    f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
-    f_mid = f_mid[f_mid < 0.5 / dt]
+    f_mid = midway_grid(dt, N)
     # the plant-independent factors z^-m, g and P_n^-1, once per grid
     factors = {grid: (np.exp(-2j * np.pi * x * dt * m), _g(dob, x, dt), freqresp(dob.inverse, x))
                for grid, x in (("main", f), ("mid", f_mid), ("harm", harmonics_hz))}
@@ -206,7 +195,7 @@ def with_numerator(
 ) -> DualStageDesign:
     """The design with the RDOB numerator ``h`` of ``loop`` set to the FIR of the
     cosine coefficients ``c``, or to the given zero-phase filter."""
-    dob = design.vcm_dob if loop == "vcm" else design.pzt_dob
+    dob = design.dob(loop)
     if isinstance(c, ZeroPhaseFilter):
         h = c
     else:

@@ -25,7 +25,7 @@ import casadi as ca
 import numpy as np
 import scipy.signal as sig
 
-from design.convex import RdobDesignProblem, evaluate_h
+from design.convex import QLimits, RdobDesignProblem, evaluate_h
 
 __all__ = ["IirNumerator", "RefineResult", "refine_numerator", "fit_numerator"]
 
@@ -232,15 +232,17 @@ def refine_numerator(
     *,
     order: int,
     r_max: float,
+    limits: QLimits | None = None,
     objective: str = "pes_variance",
-    waterbed_db: float | None = None,
-    peak_sensitivity_db: float | None = None,
-    stroke_3sigma_track: float | None = None,
-    stroke_peak_track: float | None = None,
-    low_band_share: float | None = None,
     max_iter: int = 300,
 ) -> RefineResult:
-    """Refine to ``|G|^2`` of order ``order`` (see the module docstring)."""
+    """Refine to ``|G|^2`` of order ``order`` (see the module docstring) under ``limits``
+    (and the problem's mismatch cap ``h_bound``), from the convex numerator's values
+    ``h_convex`` on the main, harmonic and midway grids."""
+    limits = QLimits() if limits is None else limits
+    waterbed_db, peak_sensitivity_db = limits.waterbed_amplification_db, limits.peak_sensitivity_db
+    s3, speak = limits.pzt_stroke_3sigma_pct, limits.pzt_stroke_peak_pct
+    low_band_share = limits.pzt_low_band_share
     t0 = time.perf_counter()
     conv = evaluate_h(pb, *h_convex, exact=True)
     start = fit_numerator(pb, h_convex[0], order, r_max)
@@ -292,11 +294,11 @@ def refine_numerator(
         add(s2, np.full(pb.f_hz.size, 10 ** (peak_sensitivity_db / 10)))
     if t2 is not None:
         var3 = 9 * ca.dot(_dm(pb.weight), t2)
-        if stroke_3sigma_track is not None:
-            add(ca.vertcat(var3), stroke_3sigma_track**2)
-        if stroke_peak_track is not None:
+        if s3 is not None:
+            add(ca.vertcat(var3), (s3 / 100) ** 2)
+        if speak is not None:
             peak = ca.dot(_dm(np.sqrt(2 * pb.p_harm)), ca.sqrt(th2 + 1e-30)) + ca.sqrt(var3 + 1e-30)
-            add(ca.vertcat(peak), stroke_peak_track)
+            add(ca.vertcat(peak), speak / 100)
         if low_band_share is not None and pb.low_band_hz is not None:
             sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
             add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)
@@ -308,12 +310,8 @@ def refine_numerator(
                                             max_iter, warm=True)
     cand = IirNumerator(order, xs)
     got, began = values(cand), values(start)
-    limits = {"waterbed_amplification_db": waterbed_db, "peak_sensitivity_db": peak_sensitivity_db,
-              "pzt_stroke_3sigma_track": stroke_3sigma_track, "pzt_stroke_peak_track": stroke_peak_track,
-              "pzt_low_band_share": low_band_share}
-
     def feasible(v: dict[str, float], num: IirNumerator) -> bool:
-        ok = all(v.get(k, -np.inf) <= lim + 1e-6 * max(1.0, abs(lim)) for k, lim in limits.items() if lim is not None)
+        ok = not limits.broken(v, 1e-6)
         hv = num.response(pb.f_hz, pb.dt)
         return ok and bool(np.all(hv <= cap * (1 + CAP_TOL)))
 

@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
-import copy
 import shutil
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from dualservo.build import Built, build
+from dualservo.build import build
 from dualservo.export import closed_loop_arrays, filters_document
 from dualservo.firmware import c_header, mat_bytes, quantisation_effects, quantisation_key
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
-from dualservo.problem import Problem, ProblemError, load_problem, parse_problem
+from dualservo.problem import ProblemError, load_problem
+from dualservo.redesign import run_redesign
+from dualservo.studies import KindResult, run_seed_reproduction, run_study
 from validation.report import plotly_js_path
 
-__all__ = ["Outcome", "run_problem", "write_index", "as_written_problem"]
+__all__ = ["Outcome", "RUNNERS", "run_problem", "write_index"]
 
 
 @dataclass
@@ -29,87 +31,12 @@ class Outcome:
     summary: list[dict] = field(default_factory=list)
 
 
-def _set_dotted(d: dict, key: str, value) -> None:
-    parts = key.split(".")
-    cur = d
-    for p in parts[:-1]:
-        if p not in cur or not isinstance(cur[p], dict):
-            raise KeyError(key)
-        cur = cur[p]
-    if parts[-1] not in cur and not isinstance(cur, dict):
-        raise KeyError(key)
-    cur[parts[-1]] = value
-
-
-def as_written_problem(problem: Problem, path: str) -> Problem:
-    """The problem with its ``as_written`` values substituted (the report read literally)."""
-    data = copy.deepcopy(problem.model_dump(by_alias=True, exclude_none=True))
-    errors = []
-    for key, value in problem.as_written.items():
-        try:
-            _set_dotted(data, key, value)
-        except KeyError:
-            errors.append((f"as_written.{key}", "no such key in the problem"))
-    if errors:
-        raise ProblemError(path, errors)
-    data["as_written"] = {}
-    return parse_problem(data, path)
-
-
-def _seed_reproduction(built: Built, path: str, timings: dict, *, jobs: int, cache) -> tuple[dict, str, list[dict]]:
-    from validation.seed_report import render_seed_report
-    from validation.seed_study import seed_study
-
-    aw_built = None
-    aw_err = ""
-    if built.problem.as_written:
-        try:
-            aw_built = build(as_written_problem(built.problem, path), path)
-        except ProblemError as exc:
-            aw_err = "The as-written design could not be built: " + "; ".join(f"{k}: {r}" for k, r in exc.errors)
-    t = time.perf_counter()
-    study = seed_study(built, aw_built, aw_err, jobs=jobs, cache=cache)
-    timings["design"] = time.perf_counter() - t
-    candidates = []
-    summary = []
-    for c in built.problem.candidates:
-        lm = study.with_rdob[c.name]
-        st = study.stability[c.name]
-        rho = max(s.spectral_radius for s in st)
-        cons = [{"name": "robust_stability", "value": rho, "limit": 1.0, "satisfied": rho < 1.0}]
-        margins = {"vcm": lm.vcm.as_dict()}
-        if lm.pzt is not None:
-            margins["pzt"] = lm.pzt.as_dict()
-        candidates.append({
-            "name": c.name, "role": c.role, "closed_loop_stable": all(s.stable for s in st), "margins": margins,
-            "metrics": _no_metrics(), "worst_case": _no_metrics(), "plants": len(st), "constraints": cons,
-            "unstable_cases": [s.label for s in st if not s.stable],
-        })
-        summary.append({"candidate": c.name, "stable": all(s.stable for s in st), "constraints_held": rho < 1.0})
-    result = {
-        "seed_checks": [c.as_dict() for c in study.checks],
-        "candidates": candidates,
-        "reproduction": {
-            "table2_reconstructed": {"vcm": study.table2.vcm.as_dict(),
-                                     **({"pzt": study.table2.pzt.as_dict()} if study.table2.pzt else {})},
-            "table2_as_written": None if study.as_written is None else {
-                "vcm": study.as_written.vcm.as_dict(),
-                **({"pzt": study.as_written.pzt.as_dict()} if study.as_written.pzt else {})},
-            "as_written_spectral_radius": None if study.as_written_stability is None
-            else study.as_written_stability.spectral_radius,
-            "as_written_note": study.as_written_note,
-        },
-    }
-    html_text = render_seed_report(built, study, timings)
-    return result, html_text, summary
-
-
-def _no_metrics() -> dict:
-    """The metrics keys of result.json schema 1 for a problem that does not simulate."""
-    return dict.fromkeys(
-        ("nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct", "pzt_stroke_peak_pct",
-         "pzt_stroke_3sigma_pct", "pzt_saturated_samples")
-    )
+# one runner a problem kind
+RUNNERS: dict[str, Callable[..., KindResult]] = {
+    "seed_reproduction": run_seed_reproduction,
+    "validation": run_study,
+    "redesign": run_redesign,
+}
 
 
 def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False, cache=None,
@@ -125,18 +52,15 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
         return Outcome(str(path), name, 2, exc.lines())
     timings: dict[str, float] = {}
     try:
-        if problem.kind == "seed_reproduction":
-            result, html_text, summary = _seed_reproduction(built, str(path), timings, jobs=jobs, cache=cache)
-        else:
-            from dualservo.studies import run_study
-
-            result, html_text, summary = run_study(built, str(path), timings, jobs=jobs, progress=progress, cache=cache)
+        kind = RUNNERS[problem.kind](built, str(path), timings, jobs=jobs, progress=progress, cache=cache)
     except ProblemError as exc:
         return Outcome(str(path), name, 2, exc.lines())
+    result, html_text, summary = kind.result, kind.html, kind.summary
+    # the exports are of the candidates as judged (a redesign's new filters)
+    built = replace(built, candidates=kind.designs)
     timings.setdefault("design", 0.0)
     timings.setdefault("validation", 0.0)
-    extra_filters = result.pop("_extra_filters", None)
-    filters = filters_document(built, extra_filters)
+    filters = filters_document(built)
     if quantisation:
         t = time.perf_counter()
         if cache is None:

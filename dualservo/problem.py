@@ -8,6 +8,7 @@ carrying one ``(key, reason)`` per error, printed by the CLI as
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import tomllib
@@ -22,6 +23,7 @@ __all__ = [
     "Problem",
     "load_problem",
     "parse_problem",
+    "as_written_problem",
 ]
 
 
@@ -507,3 +509,30 @@ def load_problem(path: str | Path) -> Problem:
     path = Path(path)
     data = _read_toml(path, (path.resolve(),))
     return parse_problem(data, str(path))
+
+
+def _set_dotted(d: dict, key: str, value) -> None:
+    parts = key.split(".")
+    cur = d
+    for p in parts[:-1]:
+        if p not in cur or not isinstance(cur[p], dict):
+            raise KeyError(key)
+        cur = cur[p]
+    if parts[-1] not in cur and not isinstance(cur, dict):
+        raise KeyError(key)
+    cur[parts[-1]] = value
+
+
+def as_written_problem(problem: Problem, path: str) -> Problem:
+    """The problem with its ``as_written`` values substituted (the report read literally)."""
+    data = copy.deepcopy(problem.model_dump(by_alias=True, exclude_none=True))
+    errors = []
+    for key, value in problem.as_written.items():
+        try:
+            _set_dotted(data, key, value)
+        except KeyError:
+            errors.append((f"as_written.{key}", "no such key in the problem"))
+    if errors:
+        raise ProblemError(path, errors)
+    data["as_written"] = {}
+    return parse_problem(data, path)

@@ -1,150 +1,168 @@
-"""Problem kinds that judge candidates in the time domain: ``validation`` (the seed's
-candidates, Figs. 17-18) and ``redesign`` (convex and refined candidates)."""
+"""Problem kinds ``seed_reproduction`` and ``validation``, and the judging every kind
+that simulates shares: from a built problem to result.json's candidates and the report.
+
+The computing is in :mod:`validation` (:mod:`validation.judge`, :mod:`validation.study`,
+:mod:`validation.seed_study`); this module passes the problem's values down and
+assembles what the pipeline writes.
+"""
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
-import numpy as np
-
-from design.plants import discretize
-from dualservo.build import Built
+from design.dualstage import DualStageDesign
+from dualservo.build import Built, build
+from dualservo.problem import ProblemError, as_written_problem
 from dualservo.progress import steps
 from validation.cache import RunCache
-from validation.stability import design_digest
-from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep
+from validation.judge import (
+    LoopMargins,
+    candidate_constraints,
+    candidate_margins,
+    candidate_record,
+    summary_rows,
+)
+from validation.metrics import METRIC_KEYS
+from validation.seed_report import render_seed_report
+from validation.seed_study import AsWritten, seed_study
+from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep_record
 from validation.study_report import render_validation_report
 
-__all__ = ["run_study", "candidate_constraints", "result_candidate", "summary_rows", "sweep_seeds"]
+__all__ = ["KindResult", "Judged", "judge_candidates", "run_study", "run_seed_reproduction"]
 
 
-def candidate_constraints(built: Built, ev: CandidateEvaluation, extra: dict[str, float] | None = None) -> list[dict]:
-    """The problem's constraints evaluated for one candidate (time-domain ones here,
-    frequency-domain ones passed in ``extra`` by the design step)."""
-    values = {"robust_stability": ev.max_spectral_radius}
-    if ev.worst is not None:
-        values["pzt_stroke_peak_pct"] = ev.worst.pzt_stroke_peak_pct
-        values["pzt_stroke_3sigma_pct"] = ev.worst.pzt_stroke_3sigma_pct
-    values.update(extra or {})
-    out = []
-    names = [c.name for c in built.problem.constraints]
-    if "robust_stability" not in names:
-        out.append({"name": "robust_stability", "value": values["robust_stability"], "limit": 1.0,
-                    "satisfied": values["robust_stability"] < 1.0})
-    for c in built.problem.constraints:
-        v = values.get(c.name)
-        if v is None:
-            out.append({"name": c.name, "value": None, "limit": c.limit, "satisfied": False,
-                        "note": "not evaluated: no stable simulation"})
-            continue
-        ok = v < c.limit if c.name == "robust_stability" else v <= c.limit
-        out.append({"name": c.name, "value": v, "limit": c.limit, "satisfied": bool(ok)})
-    return out
+@dataclass(frozen=True)
+class KindResult:
+    """What a problem kind gives the pipeline: result.json's kind-specific part, the
+    report, the CLI's summary rows, and the designs of the candidates as judged (the
+    exports are written from these)."""
+
+    result: dict
+    html: str
+    summary: list[dict]
+    designs: dict[str, DualStageDesign]
 
 
-def _metrics_dict(m) -> dict:
-    keys = ("nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct", "pzt_stroke_peak_pct",
-            "pzt_stroke_3sigma_pct", "pzt_saturated_samples")
-    return dict.fromkeys(keys) if m is None else m.as_dict()
+@dataclass(frozen=True)
+class Judged:
+    """Every candidate simulated and judged: evaluations, margins, constraints, records."""
+
+    evals: dict[str, CandidateEvaluation]
+    margins: dict[str, LoopMargins]
+    constraints: dict[str, list[dict]]
+    candidates: list[dict]
 
 
-def result_candidate(name: str, role: str, ev: CandidateEvaluation, margins: dict, cons: list[dict]) -> dict:
-    return {
-        "name": name,
-        "role": role,
-        "closed_loop_stable": ev.stable,
-        "margins": margins,
-        "metrics": _metrics_dict(ev.nominal),
-        "worst_case": _metrics_dict(ev.worst),
-        "plants": len(ev.stability),
-        "constraints": cons,
-        "unstable_cases": ev.unstable_cases,
-    }
-
-
-def _margins(built: Built, cache: RunCache | None = None) -> dict[str, dict]:
-    """Each candidate's loop margins on the nominal full-order plant."""
-    pv = discretize(built.vcm_plant, built.dt)
-    pm = discretize(built.pzt_plant, built.dt) if built.pzt_plant is not None else None
-    out = {}
-    for name, d in built.candidates.items():
-        def compute(d=d):
-            mv, mm = d.margins(pv, pm if d.dual_stage else None)
-            return {"vcm": mv.as_dict(), **({"pzt": mm.as_dict()} if mm is not None else {})}
-
-        key = ("margins", design_digest(d), built.vcm_plant, built.pzt_plant if d.dual_stage else None, built.dt)
-        out[name] = compute() if cache is None else cache.get_or_compute(key, compute)
-    return out
-
-
-def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False, cache=None):
+def judge_candidates(built: Built, designs: dict[str, DualStageDesign], timings: dict, *,
+                     frequency_values: dict[str, dict[str, float]] | None = None, jobs: int = 1,
+                     progress: bool = False, cache: RunCache | None = None) -> Judged:
+    """Margins, time-domain evaluation on the plant set and constraints of every
+    candidate of ``built``'s problem, with ``designs`` as the candidates' designs;
+    ``frequency_values`` the frequency-domain constraint values by candidate."""
     p = built.problem
-    if p.kind == "redesign":
-        from dualservo.redesign import run_redesign
-
-        return run_redesign(built, path, timings, jobs=jobs, progress=progress, cache=cache)
     spec = p.validation
-    period = p.timing.sectors
-    dist = make_disturbances(spec, built.dt, period)
-    t0 = time.perf_counter()
-    margins = _margins(built, cache)
-    timings["design"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    margins = candidate_margins(designs, built.vcm_plant, built.pzt_plant, built.dt, cache)
+    timings["margins"] = time.perf_counter() - t
+    dist = make_disturbances(spec, built.dt, p.timing.sectors)
     evals: dict[str, CandidateEvaluation] = {}
     t = time.perf_counter()
-    sim_seconds = 0.0
     for c in steps(p.candidates, "validation (candidates x plants)", enabled=progress):
-        ev = evaluate_candidate(
-            c.name, built.candidates[c.name], built.cases, dist, period=period,
+        evals[c.name] = evaluate_candidate(
+            c.name, designs[c.name], built.cases, dist, period=p.timing.sectors,
             stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate, jobs=jobs, cache=cache,
         )
-        sim_seconds += ev.sim_seconds
-        evals[c.name] = ev
     timings["validation"] = time.perf_counter() - t
-    timings["simulation_only"] = sim_seconds
-    constraints = {name: candidate_constraints(built, ev) for name, ev in evals.items()}
-    candidates = [result_candidate(c.name, c.role, evals[c.name], margins[c.name], constraints[c.name])
+    timings["simulation_only"] = sum(ev.sim_seconds for ev in evals.values())
+    limits = [(c.name, c.limit) for c in p.constraints]
+    extra = frequency_values or {}
+    constraints = {name: candidate_constraints(limits, ev, extra.get(name)) for name, ev in evals.items()}
+    candidates = [candidate_record(c.name, c.role, evals[c.name], margins[c.name], constraints[c.name])
                   for c in p.candidates]
-    figure_set = "rro" if set(spec.sources) == {"rro"} else "all"
-    html_text = render_validation_report(
-        p.title, p.description, evals, built.baseline_name, constraints=constraints, margins=margins,
-        spectrum_max_hz=spec.spectrum_max_hz, figure_set=figure_set, timings=timings,
-        stroke_limit_track=spec.stroke_limit_track,
-    )
-    summary = summary_rows(candidates)
-    result = {"candidates": candidates, "plants": len(built.cases),
-              "samples_simulated": sum(ev.samples for ev in evals.values())}
-    sweep = sweep_seeds(built, evals, jobs=jobs, timings=timings)
-    if sweep:
-        result["seed_sweep"] = sweep
-    return result, html_text, summary
+    return Judged(evals, margins, constraints, candidates)
 
 
-def summary_rows(candidates: list[dict]) -> list[dict]:
-    """The CLI's summary table rows: each candidate's worst case and whether its constraints hold."""
-    return [{"candidate": c["name"], "pes_3sigma_pct": c["worst_case"]["pes_3sigma_pct"],
-             "rpe_pp_pct": c["worst_case"]["rpe_pp_pct"], "pzt_stroke_peak_pct": c["worst_case"]["pzt_stroke_peak_pct"],
-             "constraints_held": all(x["satisfied"] for x in c["constraints"])} for c in candidates]
-
-
-def sweep_seeds(built: Built, evals: dict[str, CandidateEvaluation], *, jobs: int, timings: dict) -> dict:
-    """``validation.extra_seeds``: each candidate on each further disturbance seed, and
-    the spread of its worst-case PES3σ and RPEpp over all seeds (the problem's included)."""
+def simulated_result(built: Built, designs: dict[str, DualStageDesign], judged: Judged, timings: dict, *,
+                     jobs: int) -> dict:
+    """result.json's candidates, plant count, samples simulated and, with
+    ``validation.extra_seeds``, the seed sweep."""
     spec = built.problem.validation
-    if not spec.extra_seeds:
-        return {}
-    t = time.perf_counter()
-    out = {}
-    for name, ev in evals.items():
-        runs = seed_sweep(ev, built.candidates[name], built.cases, spec, built.dt, built.problem.timing.sectors,
-                          jobs=jobs)
-        first = {"seed": spec.seed, "nominal": None if ev.nominal is None else ev.nominal.as_dict(),
-                 "worst_case": None if ev.worst is None else ev.worst.as_dict(), "diverged": 0}
-        runs = [first] + runs
-        worst = [r["worst_case"]["pes_3sigma_pct"] for r in runs if r["worst_case"]]
-        rpe = [r["worst_case"]["rpe_pp_pct"] for r in runs if r["worst_case"]]
-        out[name] = {"runs": runs, "worst_pes_3sigma_pct": {"min": min(worst, default=None), "max": max(worst, default=None),
-                                                           "mean": float(np.mean(worst)) if worst else None},
-                     "worst_rpe_pp_pct": {"min": min(rpe, default=None), "max": max(rpe, default=None)}}
-    timings["seed_sweep"] = time.perf_counter() - t
-    return out
+    result = {"candidates": judged.candidates, "plants": len(built.cases),
+              "samples_simulated": sum(ev.samples for ev in judged.evals.values())}
+    if spec.extra_seeds:
+        t = time.perf_counter()
+        result["seed_sweep"] = {
+            name: seed_sweep_record(ev, designs[name], built.cases, spec, built.dt, built.problem.timing.sectors,
+                                    jobs=jobs) for name, ev in judged.evals.items()}
+        timings["seed_sweep"] = time.perf_counter() - t
+    return result
 
+
+def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
+              cache: RunCache | None = None) -> KindResult:
+    """Kind ``validation``: the problem's candidates judged on its plant set (the seed's
+    configurations, Figs. 17-18)."""
+    p = built.problem
+    designs = dict(built.candidates)
+    judged = judge_candidates(built, designs, timings, jobs=jobs, progress=progress, cache=cache)
+    timings["design"] = timings["margins"]
+    spec = p.validation
+    html_text = render_validation_report(
+        p.title, p.description, judged.evals, built.baseline_name, constraints=judged.constraints,
+        margins={k: m.as_dict() for k, m in judged.margins.items()}, spectrum_max_hz=spec.spectrum_max_hz,
+        figure_set="rro" if set(spec.sources) == {"rro"} else "all", timings=timings,
+        stroke_limit_track=spec.stroke_limit_track, seed_claims=True,
+    )
+    result = simulated_result(built, designs, judged, timings, jobs=jobs)
+    return KindResult(result, html_text, summary_rows(judged.candidates), designs)
+
+
+def run_seed_reproduction(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
+                          cache: RunCache | None = None) -> KindResult:
+    """Kind ``seed_reproduction``: Table 2 and every printed number, for the
+    reconstruction and for the report read literally, and stability on the plant set."""
+    p = built.problem
+    aw, aw_err = None, ""
+    if p.as_written:
+        try:
+            b = build(as_written_problem(p, path), path)
+            aw = AsWritten(b.candidates[b.baseline_name], b.vcm_plant, b.pzt_plant, b.cases[0])
+        except ProblemError as exc:
+            aw_err = "The as-written design could not be built: " + "; ".join(f"{k}: {r}" for k, r in exc.errors)
+    t = time.perf_counter()
+    study = seed_study(
+        dict(built.candidates), built.baseline_name, vcm_plant=built.vcm_plant, pzt_plant=built.pzt_plant,
+        vcm_nominal=built.vcm_nominal, vcm_controller=built.vcm_controller, pzt_controller=built.pzt_controller,
+        cases=built.cases, dt=built.dt, rpm=p.timing.rpm, sectors=p.timing.sectors,
+        rdob_alpha=p.design.vcm_rdob.alpha if p.design.vcm_rdob is not None else 0.999,
+        as_written=aw, as_written_error=aw_err, jobs=jobs, cache=cache,
+    )
+    timings["design"] = time.perf_counter() - t
+    no_metrics = dict.fromkeys(METRIC_KEYS)
+    candidates, summary = [], []
+    for c in p.candidates:
+        st = study.stability[c.name]
+        rho = max(s.spectral_radius for s in st)
+        stable = all(s.stable for s in st)
+        candidates.append({
+            "name": c.name, "role": c.role, "closed_loop_stable": stable,
+            "margins": study.with_rdob[c.name].as_dict(), "metrics": no_metrics, "worst_case": no_metrics,
+            "plants": len(st), "constraints": [{"name": "robust_stability", "value": rho, "limit": 1.0,
+                                                "satisfied": rho < 1.0}],
+            "unstable_cases": [s.label for s in st if not s.stable],
+        })
+        summary.append({"candidate": c.name, "stable": stable, "constraints_held": rho < 1.0})
+    result = {
+        "seed_checks": [c.as_dict() for c in study.checks],
+        "candidates": candidates,
+        "reproduction": {
+            "table2_reconstructed": study.table2.as_dict(),
+            "table2_as_written": None if study.as_written is None else study.as_written.as_dict(),
+            "as_written_spectral_radius": None if study.as_written_stability is None
+            else study.as_written_stability.spectral_radius,
+            "as_written_note": study.as_written_note,
+        },
+    }
+    html_text = render_seed_report(p.title, p.description, p.assumptions, built.dt, study, timings)
+    return KindResult(result, html_text, summary, dict(built.candidates))

@@ -9,12 +9,13 @@ import control
 import numpy as np
 import pytest
 
+from design.grids import variance_grid
 from design.lti import freqresp
 from design.plants import discretize
 from validation.disturbances import DisturbanceModel, generate
 from validation.engine import simulate
 from validation.metrics import case_metrics, metrics_from_series
-from validation.spectral import nrro_variance, variance_grid
+from validation.spectral import nrro_variance
 
 ROOT = Path(__file__).resolve().parents[1]
 

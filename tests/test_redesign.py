@@ -1,5 +1,6 @@
-"""The convex redesign (design.convex via dualservo.redesign), its CasADi refinement
-(design.refine) and the H2 limit (validation.bounds), on small instances."""
+"""The convex redesign (design.convex, design.passes), its CasADi refinement
+(design.refine) and the H2 limit (validation.bounds), on small instances built from
+the bundled problems."""
 
 from __future__ import annotations
 
@@ -8,12 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from design.convex import cosine_basis, evaluate, evaluate_h, solve_rdob_q
+from design.convex import QLimits, cosine_basis, evaluate, evaluate_h, solve_rdob_q
+from design.errors import InfeasibleError
+from design.passes import convex_redesign, loop_problem
 from design.plants import discretize
 from dualservo.build import build
 from dualservo.problem import ProblemError, _read_toml, parse_problem
-from dualservo.redesign import convex_redesign, loop_problem, nrro_weight, prepare, rro_harmonic_power
+from dualservo.redesign import redesign_inputs, redesign_settings
 from validation.disturbances import DisturbanceModel, generate
+from validation.spectral import nrro_weight, rro_harmonic_power
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,16 +33,21 @@ def _small(loops=("vcm",), **redesign) -> object:
     return build(parse_problem(data, str(path)), str(path))
 
 
+def _inputs(b):
+    """The built problem's redesign data and settings, as the shell translates them."""
+    return redesign_inputs(b), redesign_settings(b.problem)
+
+
 @pytest.fixture(scope="module")
 def small():
     b = _small()
-    return b, prepare(b)
+    return (b, *_inputs(b))
 
 
 @pytest.fixture(scope="module")
 def small_problem(small):
-    b, prep = small
-    return loop_problem(b, prep, b.candidates[b.baseline_name], "vcm")
+    b, data, settings = small
+    return loop_problem(data, settings, b.candidates[b.baseline_name], "vcm")
 
 
 def test_rro_power_matches_the_generated_sequence():
@@ -63,17 +72,17 @@ def test_nrro_weight_integrates_white_noise_exactly():
 
 
 def test_convex_constraints_hold_at_the_returned_point(small):
-    b, prep = small
-    design, steps = convex_redesign(b, prep, b.candidates[b.baseline_name], "c")
+    b, data, settings = small
+    design, steps = convex_redesign(data, settings, b.candidates[b.baseline_name], "c")
     (step,) = steps
     ex = step.exact
-    lim = prep.limits
-    assert ex["waterbed_amplification_db"] <= lim["waterbed_db"] + 1e-6
-    assert ex["peak_sensitivity_db"] <= lim["peak_sensitivity_db"] + 1e-6
+    lim = data.limits
+    assert ex["waterbed_amplification_db"] <= lim.waterbed_amplification_db + 1e-6
+    assert ex["peak_sensitivity_db"] <= lim.peak_sensitivity_db + 1e-6
     assert ex["max_h_over_bound"] <= 1 + 1e-6
-    assert ex["pzt_stroke_peak_track"] <= lim["stroke_peak_track"] + 1e-9
-    # The exact objective is no worse than where it started (the report's q0).
-    assert ex["pes_variance"] <= step.baseline["pes_variance"] * (1 + 1e-9)
+    assert ex["pzt_stroke_peak_pct"] <= lim.pzt_stroke_peak_pct + 1e-7
+    # The exact objective is no worse than where it started (the baseline's q0).
+    assert ex["pes_variance"] <= step.start["pes_variance"] * (1 + 1e-9)
     # The numerator really is in the new design, and h stays in [0, 1] on the grid.
     h = np.real(design.vcm_dob.q_filter.h_response(step.problem.f_hz, b.dt))
     assert np.all(h >= -1e-7) and np.all(h <= 1 + 1e-7)
@@ -83,15 +92,15 @@ def test_convex_constraints_hold_at_the_returned_point(small):
 def test_duals_are_shadow_prices(small_problem):
     # Make the scalar PZT 3-sigma cone active; its dual must equal -dp*/dlimit.
     pb = small_problem
-    free = solve_rdob_q(pb, mismatch=True)
-    s3 = 0.997 * free.achieved["pzt_stroke_3sigma_track"]
-    r0 = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3)
-    assert r0.achieved["pzt_stroke_3sigma_track"] == pytest.approx(s3, rel=1e-5)  # active
-    lam = float(r0.duals["pzt_stroke_3sigma"][0])
+    free = solve_rdob_q(pb)
+    s3 = 0.997 * free.achieved["pzt_stroke_3sigma_pct"]
+    r0 = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3))
+    assert r0.achieved["pzt_stroke_3sigma_pct"] == pytest.approx(s3, rel=1e-5)  # active
+    lam = float(r0.duals["pzt_stroke_3sigma"][0]) / 100  # the cone is in track, the limit in %TP
     assert lam > 0
     d = 1e-4 * s3
-    r1 = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3 + d)
-    rm = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3 - d)
+    r1 = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3 + d))
+    rm = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3 - d))
     slope = (rm.objective - r1.objective) / (2 * d)  # central difference of p*(limit)
     assert lam == pytest.approx(slope, rel=0.02)
     # Complementary slackness on the box 0 <= h <= 1 and the mismatch bound.
@@ -104,32 +113,34 @@ def test_duals_are_shadow_prices(small_problem):
 
 def test_second_solver_reaches_the_same_optimum(small_problem):
     pb = small_problem
-    a = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, solver="CLARABEL")
-    b = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0, solver="SCS")
+    lim = QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=10.0)
+    a = solve_rdob_q(pb, lim, solver="CLARABEL")
+    b = solve_rdob_q(pb, lim, solver="SCS")
     assert b.objective == pytest.approx(a.objective, rel=2e-3)
     ea, eb = evaluate(pb, a.coefficients), evaluate(pb, b.coefficients)
     assert eb["pes_variance"] == pytest.approx(ea["pes_variance"], rel=2e-3)
 
 
 def test_infeasible_limits_name_the_constraint(small):
-    b, prep = small
+    b, data, settings = small
     from dataclasses import replace
 
-    bad = replace(prep, limits={**prep.limits, "peak_sensitivity_db": -20.0})
-    with pytest.raises(ProblemError) as exc:
-        convex_redesign(b, bad, b.candidates[b.baseline_name], "c")
-    assert "peak_sensitivity_db" in str(exc.value)
+    bad = replace(data, limits=replace(data.limits, peak_sensitivity_db=-20.0))
+    with pytest.raises(InfeasibleError) as exc:
+        convex_redesign(bad, settings, b.candidates[b.baseline_name], "c")
+    assert "peak_sensitivity_db" in exc.value.constraints
     assert "infeasible" in str(exc.value)
 
 
 def test_refinement_never_ends_worse_than_its_start(small, small_problem):
     from design.refine import refine_numerator
 
-    b, prep = small
+    b = small[0]
     pb = small_problem
-    r = solve_rdob_q(pb, waterbed_db=1.0, peak_sensitivity_db=10.0)
+    lim = QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=10.0)
+    r = solve_rdob_q(pb, lim)
     point = tuple(cosine_basis(f, b.dt, pb.n_taps) @ r.coefficients for f in (pb.f_hz, pb.f_harm, pb.f_mid))
-    res = refine_numerator(pb, point, order=2, r_max=0.9, waterbed_db=1.0, peak_sensitivity_db=10.0, max_iter=60)
+    res = refine_numerator(pb, point, order=2, r_max=0.9, limits=lim, max_iter=60)
     if res.start_feasible:
         assert res.objective <= res.start_objective * (1 + 1e-12)
     if res.accepted:
@@ -186,10 +197,9 @@ def test_robust_objective_does_not_worsen_the_worst_plants():
                              "objective": "pes_variance_worst", "worst_plants": 3})
     data["validation"]["revolutions"] = 10
     b = build(parse_problem(data, str(path)), str(path))
-    prep = prepare(b)
-    design, (step,) = convex_redesign(b, prep, b.candidates[b.baseline_name], "c")
+    design, (step,) = convex_redesign(*_inputs(b), b.candidates[b.baseline_name], "c")
     assert step.problem.plant_s0.shape[0] == 3
-    assert step.exact["pes_variance_worst"] <= step.baseline["pes_variance_worst"] * (1 + 1e-9)
+    assert step.exact["pes_variance_worst"] <= step.start["pes_variance_worst"] * (1 + 1e-9)
     assert step.exact["pes_variance_max"] >= step.exact["pes_variance_worst"]
 
 
@@ -206,14 +216,13 @@ def test_an_exact_pass_is_a_majorise_minimise_step(objective):
                              "objective": objective, "worst_plants": 2})
     data["validation"]["revolutions"] = 10
     b = build(parse_problem(data, str(path)), str(path))
-    prep = prepare(b)
     base = b.candidates[b.baseline_name]
-    pb0 = loop_problem(b, prep, base, "vcm", reference=base)
+    pb0 = loop_problem(*_inputs(b), base, "vcm", reference=base)
     q = base.vcm_dob.q_filter
     at = tuple(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid))
     pb = pb0.linearised_at(*at)
     start = evaluate_h(pb, *at, exact=True)[objective]
-    r = solve_rdob_q(pb, objective=objective, waterbed_db=1.0)
+    r = solve_rdob_q(pb, QLimits(waterbed_amplification_db=1.0), objective=objective)
     assert r.status == "optimal"
     got = evaluate(pb, r.coefficients, exact=True)[objective]
     assert r.objective >= got * (1 - 1e-6)
@@ -225,15 +234,15 @@ def test_stroke_3sigma_limit_with_a_peak_limit_is_one_cone():
     # With both stroke limits the 3-sigma limit is u <= s3 on the peak's epigraph
     # variable; it must still hold at the returned point, and bind when tight.
     b = _small(loops=("pzt",))
-    prep = prepare(b)
-    pb = loop_problem(b, prep, b.candidates[b.baseline_name], "pzt")
-    free = solve_rdob_q(pb, mismatch=True)
-    s3 = 0.98 * free.achieved["pzt_stroke_3sigma_track"]
-    speak = 10 * free.achieved["pzt_stroke_peak_track"]
-    r = solve_rdob_q(pb, mismatch=True, stroke_3sigma_track=s3, stroke_peak_track=speak)
-    assert r.achieved["pzt_stroke_3sigma_track"] == pytest.approx(s3, rel=1e-5)
-    assert r.achieved["pzt_stroke_peak_track"] <= speak
+    pb = loop_problem(*_inputs(b), b.candidates[b.baseline_name], "pzt")
+    free = solve_rdob_q(pb)
+    s3 = 0.98 * free.achieved["pzt_stroke_3sigma_pct"]
+    speak = 10 * free.achieved["pzt_stroke_peak_pct"]
+    r = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3, pzt_stroke_peak_pct=speak))
+    assert r.achieved["pzt_stroke_3sigma_pct"] == pytest.approx(s3, rel=1e-5)
+    assert r.achieved["pzt_stroke_peak_pct"] <= speak
     assert float(r.duals["pzt_stroke_3sigma"][0]) > 0
     # the peak limit alone still counts the 3-sigma part of the peak
-    p_only = solve_rdob_q(pb, mismatch=True, stroke_peak_track=0.99 * free.achieved["pzt_stroke_peak_track"])
-    assert p_only.achieved["pzt_stroke_peak_track"] <= 0.99 * free.achieved["pzt_stroke_peak_track"] * (1 + 1e-5)
+    peak = 0.99 * free.achieved["pzt_stroke_peak_pct"]
+    p_only = solve_rdob_q(pb, QLimits(pzt_stroke_peak_pct=peak))
+    assert p_only.achieved["pzt_stroke_peak_pct"] <= peak * (1 + 1e-5)

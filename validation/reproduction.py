@@ -9,15 +9,15 @@ import numpy as np
 
 from design.dualstage import DualStageDesign
 from design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
-from design.loop import decoupled_sensitivity
-from design.lqg_ltr import lqg_ltr
+from design.grids import midway_grid
+from design.loop import decoupled_sensitivity, sensitivity
 from design.lti import freqresp, series
 from design.margins import Margins
 from design.plants import ModalPlant, discretize
 from design.rdob import rdob_q_filter
 from validation import seed_reference as ref
 
-__all__ = ["SeedCheck", "seed_checks", "table2_margins", "figure_data", "sensitivity_grid"]
+__all__ = ["SeedCheck", "seed_checks", "table2_margins", "figure_data"]
 
 
 @dataclass(frozen=True)
@@ -58,15 +58,6 @@ def table2_margins(
     return bare.margins(pv, pm)
 
 
-def sensitivity_grid(dt: float, period: int) -> np.ndarray:
-    """Log grid plus dense points at every harmonic of the rotation (for the trenches)."""
-    nyq = 0.5 / dt
-    harm = np.arange(1, period // 2 + 1) / (period * dt)
-    offs = np.concatenate([-np.logspace(-2, 1.2, 12)[::-1], [0.0], np.logspace(-2, 1.2, 12)])
-    f = np.concatenate([np.logspace(0, np.log10(nyq), 3000), (harm[:, None] + offs[None, :]).ravel()])
-    return np.unique(f[(f > 0) & (f <= nyq)])
-
-
 def _margin_checks(name: str, m: Margins | None, seed: dict) -> list[SeedCheck]:
     tol = ref.TABLE2_TOLERANCE
     src = "Table 2"
@@ -94,7 +85,8 @@ def seed_checks(
     *,
     alpha: float,
     vcm_ltr_recovery: float,
-    pzt_dpm=None,
+    pzt_ltr_recovery: float | None = None,
+    pzt_control_weight: float | None = None,
 ) -> list[SeedCheck]:
     """All printed numbers of the seed report that the code recomputes."""
     checks: list[SeedCheck] = []
@@ -135,12 +127,11 @@ def seed_checks(
                             f"anti-causal part truncated to {bp.advance + 1} taps"))
     checks.append(SeedCheck("ltr_recovery_vcm", 0.0, vcm_ltr_recovery, 1e-3, "Theorem 1, eq. (9)",
                             "max |G_p G_LQG - G_TFL| / |G_TFL| with the report's R = 1e-13"))
-    if pzt_dpm is not None:
-        err = lqg_ltr(pzt_dpm, mu=ref.PZT_RECIPE["mu"], R=1e-12).recovery_error
-        checks.append(SeedCheck("ltr_recovery_pzt_cheap", 0.0, err, 1e-3, "Theorem 1, eq. (9)",
-                                "the PZT design plant model with R -> 1e-12 (the report's R = 2e-4 is not cheap)"))
+    if pzt_ltr_recovery is not None:
+        checks.append(SeedCheck("ltr_recovery_pzt", 0.0, pzt_ltr_recovery, 1e-3, "Theorem 1, eq. (9)",
+                                f"max |G_p G_LQG - G_TFL| / |G_TFL| with the report's R = {pzt_control_weight:g}"))
     ct = rdob_q_filter(ref.CHEN_TOMIZUKA_ALPHA, N, m)
-    mid = (np.arange(N // 2) + 0.5) / (N * dt)
+    mid = midway_grid(dt, N)
     amp = float(np.max(20 * np.log10(np.abs(ct.one_minus_zmq(mid, dt)))))
     checks.append(SeedCheck("chen_tomizuka_amplification_db", ref.CHEN_TOMIZUKA_AMPLIFICATION_DB, amp, 0.005,
                             "hdd_benchmark.md: Chen & Tomizuka 2014, Theorem 1",
@@ -197,9 +188,9 @@ def figure_data(
         out["fig15_rdob_sensitivity"] = {"without_rdob": ds0.exact, "with_rdob": ds.exact, "product_with_rdob": ds.product}
         out["fig16_pzt_rdob"] = {"pzt_without_rdob": ds0.pzt, "pzt_with_rdob": ds.pzt}
     else:
-        s0 = 1 / (1 + r["cv0"] * pv_f)
+        s0 = sensitivity(r["cv0"], pv_f)
         out["fig5_sensitivity"] = {"vcm": s0}
-        out["fig15_rdob_sensitivity"] = {"without_rdob": s0, "with_rdob": 1 / (1 + r["cv"] * pv_f)}
+        out["fig15_rdob_sensitivity"] = {"without_rdob": s0, "with_rdob": sensitivity(r["cv"], pv_f)}
 
     fig11 = {}
     for a in alphas:

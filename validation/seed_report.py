@@ -4,10 +4,10 @@
 from __future__ import annotations
 
 import html
+from collections.abc import Sequence
 
 import numpy as np
 
-from dualservo.build import Built
 from validation import plots
 from validation import seed_reference as ref
 from validation.report import Page
@@ -20,12 +20,14 @@ def _m(m, key):
     return None if m is None else m.as_dict()[key]
 
 
-def render_seed_report(built: Built, study: SeedStudy, timings: dict) -> str:
-    p = built.problem
-    page = Page(p.title)
-    page.text(p.description or "Reproduction of the seed design.")
+def render_seed_report(title: str, description: str, assumptions: Sequence, dt: float, study: SeedStudy,
+                       timings: dict) -> str:
+    """report.html of a seed-reproduction problem; ``assumptions`` the problem's
+    reconstructions (``key``, ``printed``, ``used``, ``reason``), ``dt`` the sample time [s]."""
+    page = Page(title)
+    page.text(description or "Reproduction of the seed design.")
     n_pass = sum(c.passed for c in study.checks)
-    page.text(f"{n_pass} of {len(study.checks)} seed checks pass. Sample time {built.dt:.6e} s.", note=True)
+    page.text(f"{n_pass} of {len(study.checks)} seed checks pass. Sample time {dt:.6e} s.", note=True)
 
     page.heading("Table 2: margins, as printed, as written, reconstructed")
     rows = []
@@ -57,7 +59,7 @@ def render_seed_report(built: Built, study: SeedStudy, timings: dict) -> str:
 
     page.heading("Assumptions of the reconstruction")
     page.table(["key", "report prints", "used", "reason"],
-               [[html.escape(a.key), html.escape(a.printed), html.escape(a.used), html.escape(a.reason)] for a in p.assumptions],
+               [[html.escape(a.key), html.escape(a.printed), html.escape(a.used), html.escape(a.reason)] for a in assumptions],
                left=4)
 
     page.heading("Margins with the RDOBs in the controllers and closed-loop stability")

@@ -5,21 +5,28 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import control
 import numpy as np
 
-from design.margins import Margins
-from design.plants import discretize
-from dualservo.build import Built
-from validation.reproduction import SeedCheck, figure_data, seed_checks, sensitivity_grid, table2_margins
+from design.dualstage import DualStageDesign, LoopController
+from design.grids import sensitivity_grid
+from design.plants import ModalPlant, PlantCase
+from validation.cache import RunCache
+from validation.judge import LoopMargins, candidate_margins
+from validation.reproduction import SeedCheck, figure_data, seed_checks, table2_margins
 from validation.stability import CaseStability, case_stability, stability_sweep
 
-__all__ = ["LoopMargins", "SeedStudy", "seed_study", "candidate_margins"]
+__all__ = ["AsWritten", "SeedStudy", "seed_study"]
 
 
 @dataclass(frozen=True)
-class LoopMargins:
-    vcm: Margins
-    pzt: Margins | None
+class AsWritten:
+    """The report's design read literally: its baseline, nominal plants and nominal case."""
+
+    baseline: DualStageDesign
+    vcm_plant: ModalPlant
+    pzt_plant: ModalPlant | None
+    nominal_case: PlantCase
 
 
 @dataclass(frozen=True)
@@ -35,38 +42,65 @@ class SeedStudy:
     f_hz: np.ndarray
 
 
-def candidate_margins(built: Built) -> dict[str, LoopMargins]:
-    """Margins of each candidate's loops (RDOBs included) on the nominal full plants."""
-    pv = discretize(built.vcm_plant, built.dt)
-    pm = discretize(built.pzt_plant, built.dt) if built.pzt_plant is not None else None
-    out = {}
-    for name, d in built.candidates.items():
-        mv, mm = d.margins(pv, pm if d.dual_stage else None)
-        out[name] = LoopMargins(mv, mm)
-    return out
+def seed_study(
+    designs: dict[str, DualStageDesign],
+    baseline: str,
+    *,
+    vcm_plant: ModalPlant,
+    pzt_plant: ModalPlant | None,
+    vcm_nominal: control.StateSpace,
+    vcm_controller: LoopController,
+    pzt_controller: LoopController | None,
+    cases: tuple[PlantCase, ...],
+    dt: float,
+    rpm: float,
+    sectors: int,
+    rdob_alpha: float,
+    as_written: AsWritten | None = None,
+    as_written_error: str = "",
+    jobs: int = 1,
+    cache: RunCache | None = None,
+) -> SeedStudy:
+    """Table 2 and every other printed number for the reconstructed design (the
+    ``baseline`` of ``designs``) and, if given, the design read literally; stability of
+    every candidate on every case; the data of the report's figures.
 
-
-def seed_study(built: Built, as_written: Built | None, as_written_error: str = "", *, jobs: int = 1, cache=None) -> SeedStudy:
-    base = built.candidates[built.baseline_name]
-    mv, mm = table2_margins(base, built.vcm_plant, built.pzt_plant)
-    p = built.problem
-    alpha = p.design.vcm_rdob.alpha if p.design.vcm_rdob is not None else 0.999
-    pzt_dpm = built.pzt_controller.ltr.dpm if built.pzt_controller is not None else None
+    Parameters
+    ----------
+    designs, baseline : dict of str to DualStageDesign, str
+        The candidates by name and the baseline's name.
+    vcm_plant, pzt_plant : ModalPlant
+        Nominal full-order plants (``pzt_plant`` None for single stage).
+    vcm_nominal : control.StateSpace
+        The VCM design model of eq. (4).
+    vcm_controller, pzt_controller : LoopController
+        The baseline controllers (their LQG/LTR records feed the Theorem-1 checks).
+    cases : tuple of PlantCase
+        The plant set.
+    dt, rpm, sectors : float, float, int
+        PES sample time [s], spindle speed [rev/min], servo sectors [-].
+    rdob_alpha : float
+        The VCM RDOB's alpha [-] (the report's 0.999 where there is none).
+    as_written, as_written_error : AsWritten or None, str
+        The design read literally, or why it could not be built.
+    """
+    base = designs[baseline]
+    mv, mm = table2_margins(base, vcm_plant, pzt_plant)
+    pzt_ltr = None if pzt_controller is None else pzt_controller.ltr
     checks = seed_checks(
-        built.dt, p.timing.rpm, p.timing.sectors, mv, mm, alpha=alpha,
-        vcm_ltr_recovery=built.vcm_controller.ltr.recovery_error, pzt_dpm=pzt_dpm,
+        dt, rpm, sectors, mv, mm, alpha=rdob_alpha, vcm_ltr_recovery=vcm_controller.ltr.recovery_error,
+        pzt_ltr_recovery=None if pzt_ltr is None else pzt_ltr.recovery_error,
+        pzt_control_weight=None if pzt_ltr is None else pzt_ltr.R,
     )
     aw = aw_stab = None
-    note = as_written_error
     if as_written is not None:
-        aw_base = as_written.candidates[as_written.baseline_name]
-        av, am = table2_margins(aw_base, as_written.vcm_plant, as_written.pzt_plant)
+        av, am = table2_margins(as_written.baseline, as_written.vcm_plant, as_written.pzt_plant)
         aw = LoopMargins(av, am)
-        bare = type(aw_base)(aw_base.dt, aw_base.vcm, aw_base.pzt, aw_base.pm_hat, name="as_written")
-        aw_stab = case_stability(bare, as_written.cases[0], as_written.dt)
-    stability = {
-        name: stability_sweep(d, built.cases, built.dt, jobs=jobs, cache=cache) for name, d in built.candidates.items()
-    }
-    f = sensitivity_grid(built.dt, p.timing.sectors)
-    figs = figure_data(base, built.vcm_plant, built.pzt_plant, built.vcm_nominal, f_hz=f, period=p.timing.sectors)
-    return SeedStudy(tuple(checks), LoopMargins(mv, mm), aw, aw_stab, note, candidate_margins(built), stability, figs, f)
+        b = as_written.baseline
+        bare = DualStageDesign(b.dt, b.vcm, b.pzt, b.pm_hat, name="as_written")
+        aw_stab = case_stability(bare, as_written.nominal_case, b.dt)
+    stability = {name: stability_sweep(d, cases, dt, jobs=jobs, cache=cache) for name, d in designs.items()}
+    f = sensitivity_grid(dt, sectors)
+    figs = figure_data(base, vcm_plant, pzt_plant, vcm_nominal, f_hz=f, period=sectors)
+    with_rdob = candidate_margins(designs, vcm_plant, pzt_plant, dt, cache)
+    return SeedStudy(tuple(checks), LoopMargins(mv, mm), aw, aw_stab, as_written_error, with_rdob, stability, figs, f)

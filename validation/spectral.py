@@ -11,19 +11,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.signal as sig
 
-from validation.disturbances import DisturbanceModel, flutter_discrete
+from validation.disturbances import DisturbanceModel, flutter_discrete, nss_rro_sequence
 
-__all__ = ["flutter_psd", "integrate_variance", "variance_grid", "nrro_variance"]
-
-
-def variance_grid(dt: float, period: int, *, n_base: int = 20000, per_harmonic: int = 40, halfwidth_hz: float = 8.0) -> np.ndarray:
-    """0..Nyquist [Hz], uniform plus dense points around every rotation harmonic."""
-    nyq = 0.5 / dt
-    base = np.linspace(0.0, nyq, n_base)
-    h = np.arange(0, period // 2 + 1) / (period * dt)
-    off = np.linspace(-halfwidth_hz, halfwidth_hz, per_harmonic)
-    f = np.concatenate([base, (h[:, None] + off[None, :]).ravel()])
-    return np.unique(f[(f >= 0) & (f <= nyq)])
+__all__ = ["flutter_psd", "integrate_variance", "nrro_variance", "nrro_weight", "rro_harmonic_power"]
 
 
 def integrate_variance(f_hz: np.ndarray, power: np.ndarray, dt: float) -> float:
@@ -63,3 +53,42 @@ def nrro_variance(
                       if "flutter" in on else 0.0)
     out["total"] = out["force"] + out["sensor_noise"] + out["flutter"]
     return out
+
+
+def rro_harmonic_power(model: DisturbanceModel, period: int) -> tuple[np.ndarray, np.ndarray]:
+    """Harmonic numbers ``k = 1 .. N/2 - 1`` and the expected RRO power at each [track^2].
+
+    The three sinusoids give ``A^2 / 2``, the NSS sequence ``2 |X_k|^2`` with
+    ``X = fft / N``; their random relative phases make the powers add in expectation.
+    """
+    k = np.arange(1, (period + 1) // 2)
+    p = np.zeros(k.size)
+    if "rro" not in model.sources:
+        return k, p
+    for h, a in zip(model.rro_harmonics, model.rro_amplitudes_track):
+        if 1 <= h < (period + 1) // 2:
+            p[h - 1] += a * a / 2
+    if model.rro_sequence_scale:
+        X = np.fft.fft(model.rro_sequence_scale * nss_rro_sequence()) / period
+        p += 2 * np.abs(X[k]) ** 2
+    return k, p
+
+
+def nrro_weight(f_hz: np.ndarray, pv_response: np.ndarray, model: DisturbanceModel, dt: float) -> np.ndarray:
+    """Quadrature weights ``(1/pi) dw_i Phi_i`` [track^2 per unit |S|^2] of the NRRO at
+    the PES on the grid ``f_hz`` [Hz]: flutter, sensor noise and the force through
+    ``P_v`` (``pv_response``, the VCM plant's response on ``f_hz``), all output-additive,
+    so that the PES variance is ``sum_i w_i |S_i|^2``."""
+    on = set(model.sources)
+    w = 2 * np.pi * np.asarray(f_hz) * dt
+    phi = np.zeros(w.size)
+    if "flutter" in on:
+        phi += flutter_psd(model, f_hz, dt)
+    if "sensor_noise" in on:
+        phi += model.sensor_noise_sigma_track**2
+    if "force" in on:
+        phi += model.force_sigma**2 * np.abs(pv_response) ** 2
+    dw = np.zeros(w.size)
+    dw[1:] += 0.5 * np.diff(w)
+    dw[:-1] += 0.5 * np.diff(w)
+    return dw * phi / np.pi

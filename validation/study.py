@@ -19,7 +19,8 @@ from validation.engine import SimulationResult, simulate
 from validation.metrics import PesMetrics, case_metrics, worst_case
 from validation.stability import CaseStability, stability_sweep
 
-__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep"]
+__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep",
+           "seed_sweep_record"]
 
 
 @dataclass(frozen=True)
@@ -173,3 +174,18 @@ def seed_sweep(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[Pl
     tasks = [delayed(_seed_job)(design, stable, spec, s, dt, period, nominal_first) for s in spec.extra_seeds]
     return list(Parallel(n_jobs=min(jobs, len(tasks)))(tasks)) if jobs > 1 and len(tasks) > 1 else [
         t[0](*t[1], **t[2]) for t in tasks]
+
+
+def seed_sweep_record(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[PlantCase, ...], spec,
+                      dt: float, period: int, *, jobs: int = 1) -> dict:
+    """result.json ``seed_sweep`` of one candidate: its runs on ``spec.seed`` (``ev``)
+    and on every further seed, and the spread of the worst-case PES3σ and RPEpp [%TP]
+    over them."""
+    first = {"seed": spec.seed, "nominal": None if ev.nominal is None else ev.nominal.as_dict(),
+             "worst_case": None if ev.worst is None else ev.worst.as_dict(), "diverged": 0}
+    runs = [first] + seed_sweep(ev, design, cases, spec, dt, period, jobs=jobs)
+    worst = [r["worst_case"]["pes_3sigma_pct"] for r in runs if r["worst_case"]]
+    rpe = [r["worst_case"]["rpe_pp_pct"] for r in runs if r["worst_case"]]
+    return {"runs": runs, "worst_pes_3sigma_pct": {"min": min(worst, default=None), "max": max(worst, default=None),
+                                                   "mean": float(np.mean(worst)) if worst else None},
+            "worst_rpe_pp_pct": {"min": min(rpe, default=None), "max": max(rpe, default=None)}}

@@ -4,6 +4,7 @@ figure pairs (Figs. 17, 18), PZT stroke, and the report's claims checked in word
 from __future__ import annotations
 
 import html
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -84,8 +85,17 @@ def render_validation_report(
     figure_set: str,
     timings: dict,
     stroke_limit_track: float,
-    extra_sections=None,
+    seed_claims: bool = False,
+    extra_sections: Sequence[Callable[[Page], None]] = (),
 ) -> str:
+    """report.html of a problem that simulates its candidates.
+
+    ``figure_set`` picks the seed's figure pairs (``"rro"``: Fig. 17, ``"all"``: Fig. 18)
+    where those candidates are present; otherwise each candidate's PES spectra are
+    shown against the baseline's. ``seed_claims``: check the seed's section-5 claims
+    (for the seed's own configurations only). ``extra_sections`` are called with the
+    page after the stroke figures.
+    """
     page = Page(title)
     page.text(description)
     page.heading("Stability on every plant and loop gain")
@@ -118,19 +128,24 @@ def render_validation_report(
             cls.append("pass" if c["satisfied"] else "fail")
     page.table(["candidate", "constraint", "value", "limit", "satisfied"], rows, left=2, row_class=cls)
 
-    page.heading("The report's claims, checked")
-    rows, cls = [], []
-    for text, held, detail in claims(evals, baseline):
-        rows.append([html.escape(text), "not measurable" if held is None else ("holds" if held else "does NOT hold"),
-                     html.escape(detail)])
-        cls.append("" if held is None else ("pass" if held else "fail"))
-    page.table(["claim", "verdict", "measured"], rows, left=3, row_class=cls)
+    if seed_claims:
+        page.heading("The report's claims, checked")
+        rows, cls = [], []
+        for text, held, detail in claims(evals, baseline):
+            rows.append([html.escape(text), "not measurable" if held is None else ("holds" if held else "does NOT hold"),
+                         html.escape(detail)])
+            cls.append("" if held is None else ("pass" if held else "fail"))
+        page.table(["claim", "verdict", "measured"], rows, left=3, row_class=cls)
 
-    page.heading("PES spectra, nominal plant")
-    for caption, names in FIGURE_PAIRS[figure_set]:
-        present = [n for n in names if n in evals and evals[n].spectra is not None]
-        if len(present) < 2:
-            continue
+    pairs = [(caption, present) for caption, names in FIGURE_PAIRS[figure_set]
+             if len(present := [n for n in names if n in evals and evals[n].spectra is not None]) >= 2]
+    if not pairs and baseline in evals and evals[baseline].spectra is not None:
+        # not the seed's configurations: every candidate against the baseline
+        pairs = [(f"{baseline} against {n}", [baseline, n]) for n, ev in evals.items()
+                 if n != baseline and ev.spectra is not None]
+    if pairs:
+        page.heading("PES spectra, nominal plant")
+    for caption, present in pairs:
         sp = evals[present[0]].spectra
         sel = sp.f_hz <= spectrum_max_hz
         curves = {}
@@ -158,7 +173,7 @@ def render_validation_report(
         t = np.arange(n_show) * 1.0
         page.figure(plots.lines(t, {k: v[:n_show] for k, v in stroke.items()}, "PZT displacement, first 10 revolutions",
                                 x_title="sample [-]", y_title="displacement [%TP]"), "PZT stroke trace.")
-    for section in extra_sections or []:
+    for section in extra_sections:
         section(page)
     page.heading("Timings")
     page.table(["step", "seconds"], [[k, v] for k, v in timings.items()])

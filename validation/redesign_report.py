@@ -4,53 +4,60 @@ to the H2 limit."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from design.redesign import LoopResponses
+from design.dualstage import DualStageDesign
+from design.grids import midway_grid
+from design.h2 import H2Limit
+from design.lti import db
+from design.passes import RedesignData, RedesignSettings
 from validation import plots
 from validation.report import Page
 
 __all__ = ["redesign_sections"]
 
 
-def redesign_sections(built, prep, designs: dict, baseline: str, steps, refinements, bode: dict, h2, record: dict,
-                      nrpe: dict[str, float | None]):
-    dt, N = built.dt, built.problem.timing.sectors
-    r = built.problem.redesign
+def redesign_sections(data: RedesignData, settings: RedesignSettings, designs: dict[str, DualStageDesign],
+                      baseline: str, bode: dict, h2: H2Limit, record: dict,
+                      nrpe: dict[str, float | None]) -> list[Callable[[Page], None]]:
+    """The report sections of a redesign, each a function of the page."""
+    dt = designs[baseline].dt
+    period = designs[baseline].dob(settings.loops[0]).q_filter.period
 
     def sensitivity(page: Page) -> None:
         page.heading("Sensitivity of the baseline and the candidates, nominal plant")
-        f = prep.f
-        curves = {}
-        for name, d in designs.items():
-            curves[name] = LoopResponses(d, prep.pv, prep.pm if d.dual_stage else None, f).sensitivity()
+        f = data.f
+        curves = {name: data.nominal(d).sensitivity() for name, d in designs.items()}
         env = {}
-        f_mid = (np.arange(N // 2) + 0.5) / (N * dt)
-        b = designs[baseline]
-        sb = LoopResponses(b, prep.pv, prep.pm if b.dual_stage else None, f_mid).sensitivity()
-        if prep.limits["waterbed_db"] is not None:
-            env["waterbed envelope (baseline + limit, midway between harmonics)"] = (
-                f_mid, 20 * np.log10(np.abs(sb)) + prep.limits["waterbed_db"])
-        if prep.limits["peak_sensitivity_db"] is not None:
-            env["peak-sensitivity limit"] = (f[[0, -1]], np.full(2, prep.limits["peak_sensitivity_db"]))
+        f_mid = midway_grid(dt, period)
+        sb = data.nominal(designs[baseline], f_mid).sensitivity()
+        # the limits as stated (the convex problems solve them a hair inside)
+        waterbed = record["limits"].get("waterbed_amplification_db")
+        peak = record["limits"].get("peak_sensitivity_db")
+        if waterbed is not None:
+            env["waterbed envelope (baseline + limit, midway between harmonics)"] = (f_mid, db(sb) + waterbed)
+        if peak is not None:
+            env["peak-sensitivity limit"] = (f[[0, -1]], np.full(2, peak))
         page.figure(plots.magnitude(f, curves, "|S|, exact (30), nominal plant", envelopes=env),
                     "Sensitivity magnitude [dB] of each candidate on the design grid with the waterbed envelope "
                     "(dashed, points midway between RRO harmonics) and the peak limit.")
 
     def filters(page: Page) -> None:
         page.heading("Q-filter numerators and Q filters")
-        f = prep.f
-        for loop in r.loops:
+        f = data.f
+        for loop in settings.loops:
             hs, qs = {}, {}
             for name, d in designs.items():
-                dob = d.vcm_dob if loop == "vcm" else d.pzt_dob
+                dob = d.dob(loop)
                 if dob is None:
                     continue
                 hs[name] = np.abs(dob.q_filter.h_response(f, dt))
                 qs[name] = dob.q_filter.response(f, dt)
             page.figure(plots.magnitude(f, hs, f"{loop.upper()} loop: numerator h(w)"),
                         f"|h| of the {loop} loop's Q filter, eq. (36) with h in place of q in its numerator; "
-                        "the baseline's h is the report's q.")
+                        "the baseline's h is its q, eq. (37)/(38).")
             page.figure(plots.magnitude(f, qs, f"{loop.upper()} loop: |Q|"), f"|Q| of the {loop} loop's RDOB.")
 
     def solver(page: Page) -> None:
