@@ -277,7 +277,9 @@ def solve_rdob_q(
         raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
     cv = np.asarray(c.value, float)
     stats = prob.solver_stats
-    duals = {name: np.concatenate([_flat(x.dual_value) for x in v]) / scale for name, v in cons.items() if v}
+    # shadow prices per unit of each limit as named (the stroke cones are in track, their limits in %TP)
+    duals = {name: np.concatenate([_flat(x.dual_value) for x in v]) / scale / (100 if name.endswith("_pct") else 1)
+             for name, v in cons.items() if v}
     return ConvexResult(
         cv, fir_from_coefficients(cv), float(prob.value) / scale, prob.status, solver,
         float(stats.solve_time or 0.0), stats.num_iters, limits, evaluate(pb, cv), duals,
@@ -451,7 +453,7 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         sigma3 = 3 * cp.norm(cp.hstack([cp.multiply(w, yr), cp.multiply(w, yi)]))
         if speak is None:
             if s3 is not None:
-                cons["pzt_stroke_3sigma"] = [sigma3 <= s3]
+                cons["pzt_stroke_3sigma_pct"] = [sigma3 <= s3]
         else:
             yhr = pb.ym_a_harm.real + cp.multiply(pb.ym_b_harm.real, hh)
             yhi = pb.ym_a_harm.imag + cp.multiply(pb.ym_b_harm.imag, hh)
@@ -462,9 +464,9 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
             tk = cp.Variable(pb.f_harm.size, name="t_harm")
             u = cp.Variable(name="u_3sigma")
             cons["pzt_stroke_peak_epigraph"] = [cp.SOC(tk, cp.vstack([yhr, yhi]), axis=0), sigma3 <= u]
-            cons["pzt_stroke_peak"] = [cp.sum(cp.multiply(amp / den_h, tk)) + u <= speak]
+            cons["pzt_stroke_peak_pct"] = [cp.sum(cp.multiply(amp / den_h, tk)) + u <= speak]
             if s3 is not None:
-                cons["pzt_stroke_3sigma"] = [u <= s3]
+                cons["pzt_stroke_3sigma_pct"] = [u <= s3]
         if share is not None and pb.low_band_hz is not None:
             sel = pb.f_hz <= pb.low_band_hz
             lim = share * np.abs(pb.one_minus_s_base[sel])

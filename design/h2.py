@@ -34,6 +34,9 @@ class GeneralizedPlant:
 
 @dataclass(frozen=True)
 class H2Limit:
+    """The least NRPE variance of any LTI controller (``variance`` [track^2]), the control
+    weight ``rho`` at which the continuation stopped, and its ``(rho, variance)`` history."""
+
     variance: float  # [track^2]
     rho: float
     history: tuple[tuple[float, float], ...]  # (rho, variance)

@@ -64,6 +64,10 @@ class IirNumerator:
 
 @dataclass(frozen=True)
 class RefineResult:
+    """What a refinement asked and got: the returned and the starting numerators, the
+    exact objective at each (and at the convex point), IPOPT's status and iterations,
+    whether IPOPT's point was kept, and the specifications achieved."""
+
     numerator: IirNumerator
     start: IirNumerator
     objective: float  # exact, at the returned numerator

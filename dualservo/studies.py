@@ -23,7 +23,6 @@ from validation.judge import (
     candidate_record,
     summary_rows,
 )
-from validation.metrics import METRIC_KEYS
 from validation.seed_report import render_seed_report
 from validation.seed_study import AsWritten, seed_study
 from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep_record
@@ -139,20 +138,12 @@ def run_seed_reproduction(built: Built, path: str, timings: dict, *, jobs: int =
         as_written=aw, as_written_error=aw_err, jobs=jobs, cache=cache,
     )
     timings["design"] = time.perf_counter() - t
-    no_metrics = dict.fromkeys(METRIC_KEYS)
     candidates, summary = [], []
     for c in p.candidates:
-        st = study.stability[c.name]
-        rho = max(s.spectral_radius for s in st)
-        stable = all(s.stable for s in st)
-        candidates.append({
-            "name": c.name, "role": c.role, "closed_loop_stable": stable,
-            "margins": study.with_rdob[c.name].as_dict(), "metrics": no_metrics, "worst_case": no_metrics,
-            "plants": len(st), "constraints": [{"name": "robust_stability", "value": rho, "limit": 1.0,
-                                                "satisfied": rho < 1.0}],
-            "unstable_cases": [s.label for s in st if not s.stable],
-        })
-        summary.append({"candidate": c.name, "stable": stable, "constraints_held": rho < 1.0})
+        ev = CandidateEvaluation(c.name, study.stability[c.name])  # stability only: nothing simulated
+        cons = candidate_constraints([], ev)
+        candidates.append(candidate_record(c.name, c.role, ev, study.with_rdob[c.name], cons))
+        summary.append({"candidate": c.name, "stable": ev.stable, "constraints_held": cons[0]["satisfied"]})
     result = {
         "seed_checks": [c.as_dict() for c in study.checks],
         "candidates": candidates,

@@ -96,7 +96,7 @@ def test_duals_are_shadow_prices(small_problem):
     s3 = 0.997 * free.achieved["pzt_stroke_3sigma_pct"]
     r0 = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3))
     assert r0.achieved["pzt_stroke_3sigma_pct"] == pytest.approx(s3, rel=1e-5)  # active
-    lam = float(r0.duals["pzt_stroke_3sigma"][0]) / 100  # the cone is in track, the limit in %TP
+    lam = float(r0.duals["pzt_stroke_3sigma_pct"][0])  # per %TP, the limit's unit
     assert lam > 0
     d = 1e-4 * s3
     r1 = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3 + d))
@@ -241,7 +241,7 @@ def test_stroke_3sigma_limit_with_a_peak_limit_is_one_cone():
     r = solve_rdob_q(pb, QLimits(pzt_stroke_3sigma_pct=s3, pzt_stroke_peak_pct=speak))
     assert r.achieved["pzt_stroke_3sigma_pct"] == pytest.approx(s3, rel=1e-5)
     assert r.achieved["pzt_stroke_peak_pct"] <= speak
-    assert float(r.duals["pzt_stroke_3sigma"][0]) > 0
+    assert float(r.duals["pzt_stroke_3sigma_pct"][0]) > 0
     # the peak limit alone still counts the 3-sigma part of the peak
     peak = 0.99 * free.achieved["pzt_stroke_peak_pct"]
     p_only = solve_rdob_q(pb, QLimits(pzt_stroke_peak_pct=peak))

@@ -25,6 +25,8 @@ _WORSE_IS_LARGER = METRIC_KEYS  # every metric: larger is worse
 
 @dataclass(frozen=True)
 class PesMetrics:
+    """The benchmark metrics of one simulated case, in %TP (``hdd_benchmark.md``)."""
+
     nrpe_3sigma_pct: float
     rpe_pp_pct: float
     tpe_pp_pct: float

@@ -31,6 +31,10 @@ class AsWritten:
 
 @dataclass(frozen=True)
 class SeedStudy:
+    """What the seed reproduction computed: the seed checks, Table 2 as reconstructed
+    and as written, the as-written closed loop's stability, every candidate's margins
+    (RDOBs included) and stability on every case, and the figure data on ``f_hz`` [Hz]."""
+
     checks: tuple[SeedCheck, ...]
     table2: LoopMargins
     as_written: LoopMargins | None

@@ -35,6 +35,10 @@ class Spectra:
 
 @dataclass
 class CandidateEvaluation:
+    """One candidate judged on a plant set: stability of every case, the benchmark
+    metrics of each stable case, the nominal and worst-case metrics, the nominal PES
+    spectra and recorded traces, and the simulation cost."""
+
     name: str
     stability: tuple[CaseStability, ...]
     metrics: dict[str, PesMetrics] = field(default_factory=dict)
@@ -145,6 +149,8 @@ def nominal_plants(cases: tuple[PlantCase, ...], dt: float):
 
 
 def make_disturbances(spec, dt: float, period: int) -> Disturbances:
+    """One realisation of the benchmark disturbances over ``spec.revolutions`` revolutions
+    of ``period`` samples at sample time ``dt`` [s] (``spec``: a problem's ``[validation]``)."""
     return generate(disturbance_model(spec), dt, spec.revolutions * period, period=period)
 
 
