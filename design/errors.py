@@ -24,3 +24,8 @@ class InfeasibleError(DesignError):
     def __init__(self, message: str, constraints: tuple[str, ...] = ()):
         super().__init__(message)
         self.constraints = constraints
+
+
+class FirmwareError(DesignError):
+    """A filters.json block that cannot be realised as second-order sections (or
+    coefficients that cannot be quantised); see :mod:`design.fixed_point`."""

@@ -1,5 +1,6 @@
-"""Firmware export (filters.mat, filters.h) and the effect of quantised coefficients,
-on the seed design (problems/seed_reproduction.toml)."""
+"""Filters as sections and in fixed point (design/fixed_point.py), their export to
+filters.mat and filters.h and the effect of quantised coefficients
+(dualservo/firmware.py), on the seed design (problems/seed_reproduction.toml)."""
 
 import io
 import re
@@ -12,21 +13,18 @@ import pytest
 import scipy.io
 import scipy.signal as sig
 
-from dualservo.export import filters_document
-from dualservo.firmware import (
+from design.fixed_point import (
     FIXED_POINT_BITS,
     FirmwareError,
     RdobBlock,
     SosBlock,
-    c_header,
     doc_response,
     firmware_blocks,
     fixed_point,
-    mat_bytes,
-    matlab_name,
-    quantisation_effects,
     unstable_sections,
 )
+from dualservo.export import filters_document
+from dualservo.firmware import _Quantised, c_header, mat_bytes, matlab_name, quantisation_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 CAND = "dual_stage_rdob"
@@ -295,8 +293,6 @@ def test_quantisation_effects_are_finite_and_q31_is_transparent(effects):
 
 
 def test_no_quantisation_reproduces_the_design(built, doc, blocks):
-    from dualservo.firmware import _Quantised
-
     d = built.candidates[CAND]
     f = np.geomspace(1.0, 0.5 / built.dt, 400)
     r = d.responses(f)
