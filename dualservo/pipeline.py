@@ -10,9 +10,10 @@ from pathlib import Path
 
 from dualservo.build import Built, build
 from dualservo.export import closed_loop_arrays, filters_document
-from dualservo.firmware import c_header, mat_bytes, quantisation_effects, quantisation_key
+from dualservo.firmware import c_header, mat_bytes
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import Problem, ProblemError, load_problem, parse_problem
+from validation.quantisation import quantisation_effects, quantisation_key
 from validation.report import plotly_js_path
 
 __all__ = ["Outcome", "run_problem", "write_index", "as_written_problem"]
@@ -139,11 +140,16 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     filters = filters_document(built, extra_filters)
     if quantisation:
         t = time.perf_counter()
+        limits = {c.name: c.limit for c in built.problem.constraints}
+        q_args = dict(vcm_plant=built.vcm_plant, pzt_plant=built.pzt_plant, cases=built.cases, dt=built.dt,
+                      period=built.problem.timing.sectors, baseline=built.baseline_name,
+                      peak_sensitivity_limit_db=limits.get("peak_sensitivity_db"))
         if cache is None:
-            result["quantisation"] = quantisation_effects(built, filters)
+            result["quantisation"] = quantisation_effects(built.candidates, filters, **q_args)
         else:
             result["quantisation"] = cache.get_or_compute(
-                quantisation_key(built, filters), lambda: quantisation_effects(built, filters))
+                quantisation_key(built.candidates, filters, **q_args),
+                lambda: quantisation_effects(built.candidates, filters, **q_args))
         timings["quantisation"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])

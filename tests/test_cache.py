@@ -3,8 +3,8 @@
 import copy
 
 from dualservo.export import filters_document
-from dualservo.firmware import quantisation_key
 from validation.cache import RunCache
+from validation.quantisation import quantisation_key
 
 
 def test_values_are_copied_in_and_out():
@@ -23,12 +23,26 @@ def test_values_are_copied_in_and_out():
 
 
 def test_quantisation_key_follows_the_filters(built):
+    def key_of(doc, **options):
+        return quantisation_key(
+            built.candidates,
+            doc,
+            vcm_plant=built.vcm_plant,
+            pzt_plant=built.pzt_plant,
+            cases=built.cases,
+            dt=built.dt,
+            period=built.problem.timing.sectors,
+            baseline=built.baseline_name,
+            **options,
+        )
+
     doc = filters_document(built)
-    key = quantisation_key(built, doc)
-    assert key == quantisation_key(built, copy.deepcopy(doc))
+    key = key_of(doc)
+    assert key == key_of(copy.deepcopy(doc))
     other = copy.deepcopy(doc)
     blocks = next(iter(other["candidates"].values()))
     block = next(iter(blocks.values()))
     block["note"] = str(block.get("note", "")) + " changed"
-    assert quantisation_key(built, other) != key
-    assert quantisation_key(built, doc, with_margins=False) != key
+    assert key_of(other) != key
+    assert key_of(doc, with_margins=False) != key
+    assert key_of(doc, peak_sensitivity_limit_db=6.0) != key

@@ -1,6 +1,7 @@
 """Filters as sections and in fixed point (design/fixed_point.py), their export to
-filters.mat and filters.h and the effect of quantised coefficients
-(dualservo/firmware.py), on the seed design (problems/seed_reproduction.toml)."""
+filters.mat and filters.h (dualservo/firmware.py) and the effect of quantised
+coefficients (validation/quantisation.py), on the seed design
+(problems/seed_reproduction.toml)."""
 
 import io
 import re
@@ -24,7 +25,8 @@ from design.fixed_point import (
     unstable_sections,
 )
 from dualservo.export import filters_document
-from dualservo.firmware import _Quantised, c_header, mat_bytes, matlab_name, quantisation_effects
+from dualservo.firmware import c_header, mat_bytes, matlab_name
+from validation.quantisation import _Quantised, quantisation_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 CAND = "dual_stage_rdob"
@@ -42,7 +44,16 @@ def blocks(doc):
 
 @pytest.fixture(scope="module")
 def effects(built, doc):
-    return quantisation_effects(built, doc)
+    return quantisation_effects(
+        built.candidates,
+        doc,
+        vcm_plant=built.vcm_plant,
+        pzt_plant=built.pzt_plant,
+        cases=built.cases,
+        dt=built.dt,
+        period=built.problem.timing.sectors,
+        baseline=built.baseline_name,
+    )
 
 
 # --------------------------------------------------------------------------- sections
