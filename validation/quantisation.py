@@ -92,8 +92,10 @@ class _Quantised:
                 if nominal is not None
                 else _freqresp(d.bare_controller(prefix), f)
             )
-            for name in self.names:
-                if name.startswith(prefix + "_") and "_rdob_" not in name:
+            # in the blocks' order, not the set's (which changes with PYTHONHASHSEED), so
+            # that the products, and result.json, are the same to the last bit every run
+            for name in self.fw:
+                if name in self.names and name.startswith(prefix + "_") and "_rdob_" not in name:
                     c0 = c0 * self.ratio(name, f)
             if dob is None:
                 out[key] = c0
