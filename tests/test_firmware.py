@@ -1,5 +1,7 @@
-"""Firmware export (filters.mat, filters.h) and the effect of quantised coefficients,
-on the seed design (problems/seed_reproduction.toml)."""
+"""Filters as sections and in fixed point (design/fixed_point.py), their export to
+filters.mat and filters.h (dualservo/firmware.py) and the effect of quantised
+coefficients (validation/quantisation.py), on the seed design
+(problems/seed_reproduction.toml)."""
 
 import io
 import re
@@ -12,21 +14,19 @@ import pytest
 import scipy.io
 import scipy.signal as sig
 
-from dualservo.export import filters_document
-from dualservo.firmware import (
+from design.fixed_point import (
     FIXED_POINT_BITS,
     FirmwareError,
     RdobBlock,
     SosBlock,
-    c_header,
     doc_response,
     firmware_blocks,
     fixed_point,
-    mat_bytes,
-    matlab_name,
-    quantisation_effects,
     unstable_sections,
 )
+from dualservo.export import filters_document
+from dualservo.firmware import c_header, mat_bytes, matlab_name
+from validation.quantisation import _Quantised, quantisation_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 CAND = "dual_stage_rdob"
@@ -44,7 +44,16 @@ def blocks(doc):
 
 @pytest.fixture(scope="module")
 def effects(built, doc):
-    return quantisation_effects(built, doc)
+    return quantisation_effects(
+        built.candidates,
+        doc,
+        vcm_plant=built.vcm_plant,
+        pzt_plant=built.pzt_plant,
+        cases=built.cases,
+        dt=built.dt,
+        period=built.problem.timing.sectors,
+        baseline=built.baseline_name,
+    )
 
 
 # --------------------------------------------------------------------------- sections
@@ -295,8 +304,6 @@ def test_quantisation_effects_are_finite_and_q31_is_transparent(effects):
 
 
 def test_no_quantisation_reproduces_the_design(built, doc, blocks):
-    from dualservo.firmware import _Quantised
-
     d = built.candidates[CAND]
     f = np.geomspace(1.0, 0.5 / built.dt, 400)
     r = d.responses(f)
