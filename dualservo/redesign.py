@@ -147,6 +147,7 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         "convex": [_step_record(s) for s in steps],
         "refined": [_refine_record(x) for x in refinements],
         "grid_points": int(data.f.size),
+        "limits": dict(problem_limits(p).items()),
         "targets": baseline_ratios(judged.candidates, base_name),
     }
     nrpe = {c["name"]: c["metrics"]["nrpe_3sigma_pct"] for c in judged.candidates}
