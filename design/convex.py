@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import ClassVar, Literal
 
 import cvxpy as cp
 import numpy as np
@@ -45,7 +45,8 @@ __all__ = ["QLimits", "RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosi
 @dataclass(frozen=True)
 class QLimits:
     """Upper limits of a Q-filter problem, each named as CONTRACT names the constraint
-    with its unit in the name (None: not imposed).
+    with its unit in the name (None: not imposed), and the back-off with which they are
+    solved.
 
     The ``mismatch_bound`` of (30) is not here: it is part of the problem itself
     (:attr:`RdobDesignProblem.h_bound`, assembled with its ``gamma``).
@@ -60,6 +61,12 @@ class QLimits:
         Predicted PZT displacement: 3 sigma, and RRO peak plus 3 sigma [%TP].
     pzt_low_band_share : float or None
         ``max |T_ym| / |1 - S_base|`` below the problem's ``low_band_hz`` [-].
+    back_off_db, back_off_rel : float
+        Each limit is solved this far inside its value: dB limits by ``back_off_db``
+        [dB], the others by the fraction ``back_off_rel`` [-] (see :meth:`solved`).
+    waterbed_budget : (int, int)
+        ``(k, n)``: the problem may use ``k / n`` of the (backed-off) waterbed limit, the
+        share a block-coordinate pass gives loop ``k`` of ``n``.
     """
 
     waterbed_amplification_db: float | None = None
@@ -67,30 +74,49 @@ class QLimits:
     pzt_stroke_3sigma_pct: float | None = None
     pzt_stroke_peak_pct: float | None = None
     pzt_low_band_share: float | None = None
+    back_off_db: float = 0.0
+    back_off_rel: float = 0.0
+    waterbed_budget: tuple[int, int] = (1, 1)
+
+    NAMES: ClassVar[tuple[str, ...]] = ("waterbed_amplification_db", "peak_sensitivity_db", "pzt_stroke_3sigma_pct",
+                                        "pzt_stroke_peak_pct", "pzt_low_band_share")
 
     def items(self) -> list[tuple[str, float]]:
-        """``(name, limit)`` of the limits imposed."""
-        return [(k, v) for k, v in vars(self).items() if v is not None]
+        """``(name, limit)`` of the limits imposed, as stated."""
+        return [(k, v) for k in self.NAMES if (v := getattr(self, k)) is not None]
 
     def without(self, name: str) -> QLimits:
         """The same limits with ``name`` dropped."""
         return replace(self, **{name: None})
 
+    def solved(self, name: str) -> float | None:
+        """The limit ``name`` as the problem imposes it: backed off, and in the problem's
+        own units (a %TP stroke limit in track)."""
+        v = getattr(self, name)
+        if v is None:
+            return None
+        if name == "waterbed_amplification_db":
+            k, n = self.waterbed_budget
+            return (v - self.back_off_db) * k / n
+        if name.endswith("_db"):
+            return v - self.back_off_db
+        if name.endswith("_pct"):
+            return v * 0.01 * (1 - self.back_off_rel)
+        return v * (1 - self.back_off_rel)
+
     def broken(self, values: dict[str, float], tol: float) -> list[str]:
-        """Names of the limits that ``values`` (keyed alike) exceed by more than ``tol``
-        times ``max(1, |limit|)``, both taken in the problem's own units (track for the
-        stroke limits, whose names say %TP)."""
+        """Names of the limits that ``values`` (keyed alike, in the names' units) exceed
+        beyond their solved value by more than ``tol`` times ``max(1, |limit|)``, both
+        taken in the problem's own units (track for the stroke limits)."""
         out = []
-        for name, lim in self.items():
-            scale = 100.0 if name.endswith("_pct") else 1.0
-            if name in values and values[name] > lim + tol * scale * max(1.0, abs(lim) / scale):
+        for name, _ in self.items():
+            if name not in values:
+                continue
+            lim = self.solved(name)
+            v = values[name] / 100 if name.endswith("_pct") else values[name]
+            if v > lim + tol * max(1.0, abs(lim)):
                 out.append(name)
         return out
-
-
-def _track(pct: float | None) -> float | None:
-    """%TP to track (the unit of the problem's responses)."""
-    return None if pct is None else pct / 100
 
 
 def cosine_basis(f_hz: np.ndarray, dt: float, n_taps: int) -> np.ndarray:
@@ -357,9 +383,9 @@ def _majorised(pb, k: float, sr, si, shr, shi, h, hh, objective: str):
 
 
 def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
-    waterbed_db, peak_db = limits.waterbed_amplification_db, limits.peak_sensitivity_db
-    s3, speak = _track(limits.pzt_stroke_3sigma_pct), _track(limits.pzt_stroke_peak_pct)
-    share = limits.pzt_low_band_share
+    waterbed_db, peak_db = limits.solved("waterbed_amplification_db"), limits.solved("peak_sensitivity_db")
+    s3, speak = limits.solved("pzt_stroke_3sigma_pct"), limits.solved("pzt_stroke_peak_pct")
+    share = limits.solved("pzt_low_band_share")
     B = cosine_basis(pb.f_hz, pb.dt, pb.n_taps)
     c = cp.Variable(pb.n_taps + 1, name="c")
     Bh = cosine_basis(pb.f_harm, pb.dt, pb.n_taps)

@@ -142,7 +142,7 @@ class RedesignData:
     plant_weights : list of (n_f,) ndarray
         NRRO weights on ``f``, plant by plant.
     limits : QLimits
-        The limits as solved (backed off by ``BACK_OFF_DB`` / ``BACK_OFF_REL``).
+        The limits as stated, with the back-off ``BACK_OFF_DB`` / ``BACK_OFF_REL`` they are solved with.
     gamma, vcm_gamma : float, float or None
         The bound on the mismatch term of (30) as solved, and a tighter one for the VCM
         loop (None: ``gamma``).
@@ -175,9 +175,8 @@ class RedesignData:
 
 
 def backed_off(limits: QLimits) -> QLimits:
-    """Each limit a hair inside its value (``BACK_OFF_DB`` for dB, ``BACK_OFF_REL`` otherwise)."""
-    return QLimits(**{k: (v - BACK_OFF_DB if k.endswith("_db") else v * (1 - BACK_OFF_REL))
-                      for k, v in limits.items()})
+    """The limits solved a hair inside their values (``BACK_OFF_DB``, ``BACK_OFF_REL``)."""
+    return replace(limits, back_off_db=BACK_OFF_DB, back_off_rel=BACK_OFF_REL)
 
 
 def redesign_data(
@@ -331,7 +330,7 @@ def _coefficient_values(pb: RdobDesignProblem, c: np.ndarray) -> tuple[np.ndarra
 def _violations(values: dict[str, float], limits: QLimits, tol: float = 1e-3) -> list[str]:
     """Names of the limits ``values`` (exact) break, beyond ``tol`` (relative), and the
     mismatch bound."""
-    share = limits.pzt_low_band_share
+    share = limits.solved("pzt_low_band_share")
     out = limits.without("pzt_low_band_share").broken(values, tol)
     if share is not None and values.get("pzt_low_band_share", 0.0) > share * (1 + tol):
         out.append("pzt_low_band_share")
@@ -373,15 +372,14 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
         A pass's point breaks a limit on the exact sensitivity.
     """
     design, steps = start, []
-    full = data.limits.waterbed_amplification_db
     for sweep in range(settings.sweeps):
         for i, loop in enumerate(settings.loops):
             limits = data.limits_for(loop)
-            if full is not None and sweep == 0:
+            if sweep == 0:
                 # The waterbed budget (against the baseline) is shared out over the first
                 # pass: loop i may use (i + 1) / n of it, so a later loop is not left with
                 # an empty feasible set where an earlier one used it all.
-                limits = replace(limits, waterbed_amplification_db=full * (i + 1) / len(settings.loops))
+                limits = replace(limits, waterbed_budget=(i + 1, len(settings.loops)))
             pb0 = loop_problem(data, settings, design, loop, reference=start)
             point = _numerator_values(pb0, design, loop)
             began = evaluate_h(pb0, *point, exact=True)

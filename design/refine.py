@@ -244,9 +244,9 @@ def refine_numerator(
     (and the problem's mismatch cap ``h_bound``), from the convex numerator's values
     ``h_convex`` on the main, harmonic and midway grids."""
     limits = QLimits() if limits is None else limits
-    waterbed_db, peak_sensitivity_db = limits.waterbed_amplification_db, limits.peak_sensitivity_db
-    s3, speak = limits.pzt_stroke_3sigma_pct, limits.pzt_stroke_peak_pct
-    low_band_share = limits.pzt_low_band_share
+    waterbed_db, peak_sensitivity_db = limits.solved("waterbed_amplification_db"), limits.solved("peak_sensitivity_db")
+    s3, speak = limits.solved("pzt_stroke_3sigma_pct"), limits.solved("pzt_stroke_peak_pct")  # track
+    low_band_share = limits.solved("pzt_low_band_share")
     t0 = time.perf_counter()
     conv = evaluate_h(pb, *h_convex, exact=True)
     start = fit_numerator(pb, h_convex[0], order, r_max)
@@ -299,10 +299,10 @@ def refine_numerator(
     if t2 is not None:
         var3 = 9 * ca.dot(_dm(pb.weight), t2)
         if s3 is not None:
-            add(ca.vertcat(var3), (s3 / 100) ** 2)
+            add(ca.vertcat(var3), s3**2)
         if speak is not None:
             peak = ca.dot(_dm(np.sqrt(2 * pb.p_harm)), ca.sqrt(th2 + 1e-30)) + ca.sqrt(var3 + 1e-30)
-            add(ca.vertcat(peak), speak / 100)
+            add(ca.vertcat(peak), speak)
         if low_band_share is not None and pb.low_band_hz is not None:
             sel = np.nonzero(pb.f_hz <= pb.low_band_hz)[0]
             add(t2[sel.tolist()], (low_band_share * np.abs(pb.one_minus_s_base[sel])) ** 2)

@@ -58,7 +58,7 @@ def redesign_settings(problem: Problem) -> RedesignSettings:
 def problem_limits(problem: Problem) -> QLimits:
     """The problem's constraints that the convex problems impose, by their CONTRACT names."""
     stated = {c.name: c.limit for c in problem.constraints}
-    return QLimits(**{k: stated.get(k) for k in QLimits.__dataclass_fields__})
+    return QLimits(**{k: stated.get(k) for k in QLimits.NAMES})
 
 
 def redesign_inputs(built: Built) -> RedesignData:

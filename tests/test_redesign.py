@@ -77,10 +77,10 @@ def test_convex_constraints_hold_at_the_returned_point(small):
     (step,) = steps
     ex = step.exact
     lim = data.limits
-    assert ex["waterbed_amplification_db"] <= lim.waterbed_amplification_db + 1e-6
-    assert ex["peak_sensitivity_db"] <= lim.peak_sensitivity_db + 1e-6
+    assert ex["waterbed_amplification_db"] <= lim.solved("waterbed_amplification_db") + 1e-6
+    assert ex["peak_sensitivity_db"] <= lim.solved("peak_sensitivity_db") + 1e-6
     assert ex["max_h_over_bound"] <= 1 + 1e-6
-    assert ex["pzt_stroke_peak_pct"] <= lim.pzt_stroke_peak_pct + 1e-7
+    assert ex["pzt_stroke_peak_pct"] / 100 <= lim.solved("pzt_stroke_peak_pct") + 1e-9
     # The exact objective is no worse than where it started (the baseline's q0).
     assert ex["pes_variance"] <= step.start["pes_variance"] * (1 + 1e-9)
     # The numerator really is in the new design, and h stays in [0, 1] on the grid.

@@ -34,8 +34,7 @@ def redesign_sections(data: RedesignData, settings: RedesignSettings, designs: d
         f_mid = midway_grid(dt, period)
         sb = data.nominal(designs[baseline], f_mid).sensitivity()
         # the limits as stated (the convex problems solve them a hair inside)
-        waterbed = record["limits"].get("waterbed_amplification_db")
-        peak = record["limits"].get("peak_sensitivity_db")
+        waterbed, peak = data.limits.waterbed_amplification_db, data.limits.peak_sensitivity_db
         if waterbed is not None:
             env["waterbed envelope (baseline + limit, midway between harmonics)"] = (f_mid, db(sb) + waterbed)
         if peak is not None:
