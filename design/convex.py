@@ -415,7 +415,9 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         obj = t
     cons: dict[str, list] = {}
     if objective == "harmonic_attenuation":
-        cons["harmonic_attenuation"] = [cp.SOC(t * np.broadcast_to(den_h, pb.f_harm.shape), cp.vstack([shr, shi]), axis=0)]
+        cons["harmonic_attenuation"] = [
+            cp.SOC(t * np.broadcast_to(den_h, pb.f_harm.shape), cp.vstack([shr, shi]), axis=0)
+        ]
     box = []
     if pb.nonnegative:
         box += [h >= 0, h <= 1]
@@ -486,7 +488,8 @@ def _culprits(pb: RdobDesignProblem, objective: str, limits: QLimits, solver: st
             g = _build(replace(pb, h_bound=np.full(pb.h_bound.shape, np.inf)), objective, limits)
         else:
             g = _build(pb, objective, limits.without(drop))
-        prob = cp.Problem(cp.Minimize(g["_objective"]), g["_definitions"] + [x for v in g["_constraints"].values() for x in v])
+        constraints = g["_definitions"] + [x for v in g["_constraints"].values() for x in v]
+        prob = cp.Problem(cp.Minimize(g["_objective"]), constraints)
         try:
             prob.solve(solver=solver)
         except cp.error.SolverError:
@@ -506,7 +509,9 @@ def evaluate(pb: RdobDesignProblem, c: np.ndarray, *, exact: bool = False) -> di
                       cosine_basis(pb.f_mid, pb.dt, n) @ c, exact=exact)
 
 
-def evaluate_h(pb: RdobDesignProblem, h: np.ndarray, hh: np.ndarray, hm: np.ndarray, *, exact: bool = False) -> dict[str, float]:
+def evaluate_h(
+    pb: RdobDesignProblem, h: np.ndarray, hh: np.ndarray, hm: np.ndarray, *, exact: bool = False
+) -> dict[str, float]:
     """The specifications for numerator values ``h``, ``hh``, ``hm`` on the main, harmonic
     and midway grids."""
     one = np.ones_like

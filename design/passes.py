@@ -443,7 +443,9 @@ def refine_design(data: RedesignData, settings: RedesignSettings, start: DualSta
     (the convex design), to ``h = G(z) G(1/z)`` with ``G`` of order
     ``settings.refine_order``; a loop with no feasible IIR keeps its convex FIR."""
     design, out = start, []
-    loops = settings.loops if settings.refine_loops is None else [x for x in settings.loops if x in settings.refine_loops]
+    loops = settings.loops
+    if settings.refine_loops is not None:
+        loops = tuple(x for x in settings.loops if x in settings.refine_loops)
     for loop in loops:
         pb = loop_problem(data, settings, design, loop, reference=baseline)
         dob = design.dob(loop)

@@ -123,7 +123,8 @@ class RdobQ:
         zN = np.exp(-1j * w * N)
         if self.form == "as_printed":
             return (1 - aN * np.exp(-1j * w * (N - m))) / (1 - aN * zN)
-        return (1 - aN) * self.h_response(f_hz, dt) * np.exp(-1j * w * (N - m)) / (1 - aN * self.q_response(f_hz, dt) * zN)
+        num = (1 - aN) * self.h_response(f_hz, dt) * np.exp(-1j * w * (N - m))
+        return num / (1 - aN * self.q_response(f_hz, dt) * zN)
 
     def one_minus_zmq(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
         """``1 - z^-m Q`` (the factor the RDOB puts into the sensitivity, eq. (28), (31))."""

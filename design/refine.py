@@ -178,7 +178,9 @@ def _ipopt_generated(x, f_obj, rows, keep: np.ndarray, x0, lbx, ubx, max_iter: i
 FIT_PENALTY = 10.0  # weight of the squared relative excess over the cap in the fit
 
 
-def fit_numerator(pb: RdobDesignProblem, h_target: np.ndarray, order: int, r_max: float, *, max_iter: int = 500) -> IirNumerator:
+def fit_numerator(
+    pb: RdobDesignProblem, h_target: np.ndarray, order: int, r_max: float, *, max_iter: int = 500
+) -> IirNumerator:
     """Least-squares fit of ``|G|^2`` to ``h_target`` on the main grid, then scaled under
     the cap ``h <= min(1, h_bound)`` (the warm start).
 

@@ -50,7 +50,8 @@ def redesign_settings(problem: Problem) -> RedesignSettings:
     return RedesignSettings(
         loops=tuple(r.loops), objective=r.objective, worst_plants=r.worst_plants, vcm_half_taps=r.vcm_half_taps,
         pzt_half_taps=r.pzt_half_taps, low_band_hz=r.low_band_hz, solver=r.solver, sweeps=r.sweeps,
-        solve_approximation=r.solve_approximation, refine_loops=None if r.refine_loops is None else tuple(r.refine_loops),
+        solve_approximation=r.solve_approximation,
+        refine_loops=None if r.refine_loops is None else tuple(r.refine_loops),
         refine_order=r.refine_order, refine_max_iter=r.refine_max_iter, refine_pole_radius=r.refine_pole_radius,
     )
 
@@ -172,7 +173,8 @@ def _step_record(s: LoopStep) -> dict:
         "loop": s.loop, "sweep": s.sweep, "status": res.status, "solver": res.solver, "solve_time_s": res.solve_time_s,
         "iterations": res.iterations, "passes": s.passes, "note": s.note, "taps": int(res.taps.size),
         "predicted_pes_3sigma_pct": _pct3(s.exact["pes_variance"]),
-        "predicted_worst_pes_3sigma_pct": _pct3(s.exact["pes_variance_worst"]) if "pes_variance_worst" in s.exact else None,
+        "predicted_worst_pes_3sigma_pct": _pct3(s.exact["pes_variance_worst"]) if "pes_variance_worst" in s.exact
+        else None,
         "start_worst_pes_3sigma_pct": _pct3(s.start["pes_variance_worst"]) if "pes_variance_worst" in s.start
         else None,
         "predicted_pes_3sigma_pct_under_31": None if s.approx is None else _pct3(s.approx["pes_variance"]),

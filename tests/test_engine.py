@@ -45,7 +45,9 @@ def test_streaming_metrics_match_recorded_series(built):
     pes = sim.recorded["pes"][0][k0:]
     pzt = sim.recorded["pzt"][0][k0:]
     r = metrics_from_series(pes, pzt, 220)
-    for k in ("nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct", "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct"):
+    keys = ("nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct", "pzt_stroke_peak_pct",
+            "pzt_stroke_3sigma_pct")
+    for k in keys:
         assert getattr(m, k) == pytest.approx(getattr(r, k), rel=1e-9), k
 
 

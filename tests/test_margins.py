@@ -43,7 +43,9 @@ def test_lightly_damped_resonance_crossings_are_all_found():
     """A loop whose 0.002-damped resonance pokes above 0 dB: every crossing is found and
     each one checks out on the exact response."""
     w = 2 * np.pi * 5000.0
-    cont = control.tf([6e6], [1, 300, 0]) * control.tf([w * w * 1.4], [1, 2 * 0.002 * w, w * w]) + control.tf([0.0], [1])
+    rigid = control.tf([6e6], [1, 300, 0])
+    resonance = control.tf([w * w * 1.4], [1, 2 * 0.002 * w, w * w])
+    cont = rigid * resonance + control.tf([0.0], [1])
     loop = control.tf2ss(control.c2d(cont, DT))
     m = margins(loop)
     assert len(m.gain_crossings) >= 3

@@ -16,11 +16,14 @@ import plotly.graph_objects as go
 __all__ = ["Page", "plotly_js_path", "fmt"]
 
 _CSS = """
-body{font-family:-apple-system,Segoe UI,Helvetica,Arial,sans-serif;max-width:1180px;margin:2em auto;padding:0 1em;color:#222}
+body{font-family:-apple-system,Segoe UI,Helvetica,Arial,sans-serif;max-width:1180px;margin:2em auto;\
+padding:0 1em;color:#222}
 h1{font-size:1.6em}h2{font-size:1.25em;margin-top:2em;border-bottom:1px solid #ddd}
-table{border-collapse:collapse;margin:1em 0;font-size:.9em}td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}
+table{border-collapse:collapse;margin:1em 0;font-size:.9em}\
+td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}
 th{background:#f4f4f4}td.l,th.l{text-align:left}.fail{background:#fde2e2}.pass{background:#e5f6e5}
-.caption{font-size:.9em;color:#444;margin:.2em 0 1.5em}.note{background:#fff8e1;padding:.6em 1em;border-left:4px solid #f0c000}
+.caption{font-size:.9em;color:#444;margin:.2em 0 1.5em}\
+.note{background:#fff8e1;padding:.6em 1em;border-left:4px solid #f0c000}
 code{background:#f4f4f4;padding:0 .2em}
 """
 
@@ -70,7 +73,8 @@ class Page:
 
     def table(self, header: list[str], rows: list[list], *, left: int = 1, row_class: list[str] | None = None) -> None:
         out = ["<table><tr>"]
-        out += [f'<th class="l">{html.escape(h)}</th>' if i < left else f"<th>{html.escape(h)}</th>" for i, h in enumerate(header)]
+        out += [f'<th class="l">{html.escape(h)}</th>' if i < left else f"<th>{html.escape(h)}</th>"
+                for i, h in enumerate(header)]
         out.append("</tr>")
         for r, row in enumerate(rows):
             cls = f' class="{row_class[r]}"' if row_class and row_class[r] else ""

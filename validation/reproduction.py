@@ -67,10 +67,12 @@ def _margin_checks(name: str, m: Margins | None, seed: dict) -> list[SeedCheck]:
         vals = m.as_dict()
     note = "C P on the full-order plant, before the RDOB (section 3.3)"
     return [
-        SeedCheck(f"table2.{name}.gain_margin_db", seed["gain_margin_db"], vals["gain_margin_db"], tol["gain_margin_db"], src, note),
+        SeedCheck(f"table2.{name}.gain_margin_db", seed["gain_margin_db"], vals["gain_margin_db"],
+                  tol["gain_margin_db"], src, note),
         SeedCheck(f"table2.{name}.gain_margin_hz", seed["gain_margin_hz"], vals["gain_margin_hz"],
                   tol["relative_frequency"] * seed["gain_margin_hz"], src, note),
-        SeedCheck(f"table2.{name}.phase_margin_deg", seed["phase_margin_deg"], vals["phase_margin_deg"], tol["phase_margin_deg"], src, note),
+        SeedCheck(f"table2.{name}.phase_margin_deg", seed["phase_margin_deg"], vals["phase_margin_deg"],
+                  tol["phase_margin_deg"], src, note),
         SeedCheck(f"table2.{name}.phase_margin_hz", seed["phase_margin_hz"], vals["phase_margin_hz"],
                   tol["relative_frequency"] * seed["phase_margin_hz"], src, note),
     ]
@@ -183,9 +185,11 @@ def figure_data(
     r = design.responses(f_hz)
     if design.dual_stage and pzt_plant is not None:
         ds0 = decoupled_sensitivity(f_hz, r["cv0"], pv_f, r["cm0"], pm_f, r["pm_hat"])
-        out["fig5_sensitivity"] = {"vcm": ds0.vcm, "pzt": ds0.pzt, "overall_exact": ds0.exact, "overall_product": ds0.product}
+        out["fig5_sensitivity"] = {"vcm": ds0.vcm, "pzt": ds0.pzt, "overall_exact": ds0.exact,
+                                   "overall_product": ds0.product}
         ds = decoupled_sensitivity(f_hz, r["cv"], pv_f, r["cm"], pm_f, r["pm_hat"])
-        out["fig15_rdob_sensitivity"] = {"without_rdob": ds0.exact, "with_rdob": ds.exact, "product_with_rdob": ds.product}
+        out["fig15_rdob_sensitivity"] = {"without_rdob": ds0.exact, "with_rdob": ds.exact,
+                                         "product_with_rdob": ds.product}
         out["fig16_pzt_rdob"] = {"pzt_without_rdob": ds0.pzt, "pzt_with_rdob": ds.pzt}
     else:
         s0 = sensitivity(r["cv0"], pv_f)

@@ -19,8 +19,10 @@ PERIOD_SAMPLES = 220
 
 # Table 2: gain and phase margins of the VCM and PZT loops.
 TABLE2 = {
-    "vcm": {"gain_margin_db": 4.2766, "gain_margin_hz": 4386.0, "phase_margin_deg": 69.85, "phase_margin_hz": 982.0},
-    "pzt": {"gain_margin_db": 9.0726, "gain_margin_hz": 13199.0, "phase_margin_deg": 119.2927, "phase_margin_hz": 1156.5},
+    "vcm": {"gain_margin_db": 4.2766, "gain_margin_hz": 4386.0,
+            "phase_margin_deg": 69.85, "phase_margin_hz": 982.0},
+    "pzt": {"gain_margin_db": 9.0726, "gain_margin_hz": 13199.0,
+            "phase_margin_deg": 119.2927, "phase_margin_hz": 1156.5},
 }
 # Tolerances the reproduction is held to (issue "Reproduce the seed design exactly").
 TABLE2_TOLERANCE = {"gain_margin_db": 0.25, "phase_margin_deg": 1.0, "relative_frequency": 0.02}
