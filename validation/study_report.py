@@ -16,7 +16,7 @@ from validation.study import CandidateEvaluation
 __all__ = ["render_validation_report", "claims", "FIGURE_PAIRS"]
 
 # The seed's Figs. 17 (RRO only) and 18 (all disturbances): which candidates it overlays.
-FIGURE_PAIRS = {
+FIGURE_PAIRS: dict[str, list[tuple[str, tuple[str, ...]]]] = {
     "rro": [
         ("Fig. 17(a): single stage, with and without RDOB", ("single_stage", "single_stage_rdob")),
         ("Fig. 17(b): single stage against dual stage, no RDOB", ("single_stage", "dual_stage")),
@@ -132,38 +132,40 @@ def render_validation_report(
         page.heading("The report's claims, checked")
         rows, cls = [], []
         for text, held, detail in claims(evals, baseline):
-            rows.append([html.escape(text), "not measurable" if held is None else ("holds" if held else "does NOT hold"),
-                         html.escape(detail)])
+            verdict = "not measurable" if held is None else ("holds" if held else "does NOT hold")
+            rows.append([html.escape(text), verdict, html.escape(detail)])
             cls.append("" if held is None else ("pass" if held else "fail"))
         page.table(["claim", "verdict", "measured"], rows, left=3, row_class=cls)
 
+    spectra = {n: ev.spectra for n, ev in evals.items() if ev.spectra is not None}
     pairs = [(caption, present) for caption, names in FIGURE_PAIRS[figure_set]
-             if len(present := [n for n in names if n in evals and evals[n].spectra is not None]) >= 2]
-    if not pairs and baseline in evals and evals[baseline].spectra is not None:
+             if len(present := [n for n in names if n in spectra]) >= 2]
+    if not pairs and baseline in spectra:
         # not the seed's configurations: every candidate against the baseline
-        pairs = [(f"{baseline} against {n}", [baseline, n]) for n, ev in evals.items()
-                 if n != baseline and ev.spectra is not None]
+        pairs = [(f"{baseline} against {n}", [baseline, n]) for n in spectra if n != baseline]
     if pairs:
         page.heading("PES spectra, nominal plant")
     for caption, present in pairs:
-        sp = evals[present[0]].spectra
+        sp = spectra[present[0]]
         sel = sp.f_hz <= spectrum_max_hz
         curves = {}
         for n in present:
-            s = evals[n].spectra
+            s = spectra[n]
             curves[f"{n} PES"] = s.pes[sel]
         fig = plots.lines(sp.f_hz[sel], curves, caption, x_title="frequency [Hz]", y_title="amplitude [%TP rms]")
         page.figure(fig, f"{caption}. Averaged amplitude spectra of the PES (block length a multiple of the period, "
                          "so each harmonic of 120 Hz is one bin).")
         curves = {}
         for n in present:
-            s = evals[n].spectra
+            s = spectra[n]
             curves[f"{n} RPE"] = s.rpe[sel]
             curves[f"{n} NRPE"] = s.nrpe[sel]
-        page.figure(plots.lines(sp.f_hz[sel], curves, caption + " — RPE and NRPE apart", x_title="frequency [Hz]",
-                                y_title="amplitude [%TP rms]"), "The same PES split into its repeatable and non-repeatable parts.")
+        fig = plots.lines(sp.f_hz[sel], curves, caption + " — RPE and NRPE apart", x_title="frequency [Hz]",
+                          y_title="amplitude [%TP rms]")
+        page.figure(fig, "The same PES split into its repeatable and non-repeatable parts.")
 
-    stroke = {n: 100 * ev.recorded["pzt"][0] for n, ev in evals.items() if ev.recorded and np.any(ev.recorded["pzt"][0])}
+    stroke = {n: 100 * ev.recorded["pzt"][0] for n, ev in evals.items()
+              if ev.recorded and np.any(ev.recorded["pzt"][0])}
     if stroke:
         page.heading("PZT stroke on the nominal plant")
         page.figure(plots.histogram(stroke, "PZT displacement", x_title="PZT displacement [%TP]",
