@@ -38,8 +38,8 @@ import numpy as np
 
 from design.errors import InfeasibleError, SolverError
 
-__all__ = ["QLimits", "RdobDesignProblem", "ConvexResult", "solve_rdob_q", "cosine_basis", "fir_from_coefficients",
-           "evaluate", "evaluate_h"]
+__all__ = ["QLimits", "RdobDesignProblem", "RobustPlants", "StrokeTransfer", "ConvexResult", "solve_rdob_q",
+           "cosine_basis", "fir_from_coefficients", "evaluate", "evaluate_h"]
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,44 @@ def fir_from_coefficients(c: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class StrokeTransfer:
+    """PZT displacement per unit output disturbance, ``T_ym = (a + b h) / (1 + beta h)``
+    (``beta`` the problem's; 0 under approximation (31)), on the main grid and at the
+    RRO harmonics (complex, ``(n_f,)`` and ``(n_harm,)``)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    a_harm: np.ndarray
+    b_harm: np.ndarray
+
+
+@dataclass(frozen=True)
+class RobustPlants:
+    """The plants of the set whose predicted PES variance the robust objective
+    ``pes_variance_worst`` averages with the nominal's, and on which the peak
+    sensitivity is limited too; each array ``(P, n_f)`` (``_harm``: ``(P, n_harm)``).
+
+    Attributes
+    ----------
+    s0, s0_harm : complex ``S_0`` of each plant on the main grid and at the harmonics.
+    weight : NRRO quadrature weights of each plant [track^2 per unit |S|^2].
+    beta, beta_harm : each plant's ``beta`` of (30), so that the robust terms use the
+        plant's exact sensitivity.
+    """
+
+    s0: np.ndarray
+    s0_harm: np.ndarray
+    weight: np.ndarray
+    beta: np.ndarray
+    beta_harm: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """``P``, the number of plants."""
+        return self.s0.shape[0]
+
+
+@dataclass(frozen=True)
 class RdobDesignProblem:
     """One loop's Q-filter redesign on a frequency grid (all arrays ``(n_f,)``).
 
@@ -123,16 +161,16 @@ class RdobDesignProblem:
     s_base_mid, f_mid : baseline ``|S|`` midway between harmonics, and ``g``/``S_0`` there.
     h_bound : ``|h(w)| <= h_bound(w)`` from the mismatch bound on every plant (inf: none).
     n_taps : ``K``; ``h`` has ``2K + 1`` taps and borrows ``K`` steps.
-    ym_a, ym_b : PZT displacement per unit output disturbance, ``T_ym = a + b h`` (optional).
     beta, beta_mid, beta_harm : the exact sensitivity (30) is ``S_0 (1 - g h) / (1 + beta h)``
         and ``T_ym = (a + b h) / (1 + beta h)``; approximation (31) sets ``beta = 0``.
+    one_minus_s_base : complex ``1 - S_base`` on the main grid, the reference of the
+        low-band share.
+    ym : the PZT displacement's transfer (dual stage only; None: no stroke limits).
+    low_band_hz : band edge of ``pzt_low_band_share`` [Hz] (None: not imposed).
     at : numerator values on the three grids at which the exact problem is linearised
         (None: approximation (31)).
-    plant_s0, plant_s0_harm, plant_weight : ``(P, n)`` ``S_0``, ``S_0`` at the harmonics and
-        NRRO weights of the plants whose predicted PES variance the robust objective
-        ``pes_variance_worst`` averages.
-    plant_beta, plant_beta_harm : ``(P, n)`` their ``beta`` of (30), so that the robust
-        objective uses the exact sensitivity of each plant (None: approximation (31)).
+    robust : the plants of the robust objective and of the peak limit (None: the
+        nominal only).
     """
 
     f_hz: np.ndarray
@@ -150,37 +188,32 @@ class RdobDesignProblem:
     s_base_mid: np.ndarray
     h_bound: np.ndarray
     n_taps: int
-    ym_a: np.ndarray | None = None
-    ym_b: np.ndarray | None = None
-    ym_a_harm: np.ndarray | None = None
-    ym_b_harm: np.ndarray | None = None
+    beta: np.ndarray
+    beta_mid: np.ndarray
+    beta_harm: np.ndarray
+    one_minus_s_base: np.ndarray
+    ym: StrokeTransfer | None = None
     low_band_hz: float | None = None
-    one_minus_s_base: np.ndarray | None = None
     nonnegative: bool = True
-    beta: np.ndarray | None = None
-    beta_mid: np.ndarray | None = None
-    beta_harm: np.ndarray | None = None
     at: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    plant_s0: np.ndarray | None = None
-    plant_s0_harm: np.ndarray | None = None
-    plant_weight: np.ndarray | None = None
-    plant_beta: np.ndarray | None = None
-    plant_beta_harm: np.ndarray | None = None
+    robust: RobustPlants | None = None
 
-    def plant_denominators(self, h: np.ndarray, hh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``|1 + beta_p h|`` of the robust plants on the main and harmonic grids at
-        ``h, hh`` (ones without the plants' ``beta``)."""
-        P = self.plant_s0.shape[0]
-        if self.plant_beta is None:
-            return np.ones((P, self.f_hz.size)), np.ones((P, self.f_harm.size))
-        return np.abs(1 + self.plant_beta * h), np.abs(1 + self.plant_beta_harm * hh)
+    def robust_plants(self, objective: str) -> RobustPlants:
+        """:attr:`robust`, which ``objective`` needs; a :class:`ValueError` if the problem
+        was assembled without them."""
+        if self.robust is None:
+            raise ValueError(f"objective {objective!r} needs the problem's robust plants "
+                             "(assemble it with objective_plants)")
+        return self.robust
 
     def plant_lower_bounds(self, h) -> list:
         """Affine lower bounds of the robust plants' ``|1 + beta_p h|``
-        (:func:`_tangent_bound`; 1 under (31))."""
-        if self.at is None or self.plant_beta is None:
-            return [1.0] * self.plant_s0.shape[0]
-        return [_tangent_bound(bp, self.at[0], h)[1] for bp in self.plant_beta]
+        (:func:`_tangent_bound`; 1 under (31)); empty without robust plants."""
+        if self.robust is None:
+            return []
+        if self.at is None:
+            return [1.0] * self.robust.count
+        return [_tangent_bound(bp, self.at[0], h)[1] for bp in self.robust.beta]
 
     def linearised_at(self, h: np.ndarray, hh: np.ndarray, hm: np.ndarray) -> RdobDesignProblem:
         """The problem posed on the exact sensitivity (30), linearised at the numerator
@@ -284,13 +317,15 @@ def solve_rdob_q(
     )
 
 
-def _plant_variances(pb: RdobDesignProblem, s, sh, h, hh, *, exact: bool) -> dict[str, float]:
+def _plant_variances(pb: RdobDesignProblem, robust: RobustPlants, s, sh, h, hh, *, exact: bool) -> dict[str, float]:
     """Predicted PES variance on the nominal and the robust plants: their mean (the
     ``pes_variance_worst`` objective) and their largest."""
-    den, den_h = pb.plant_denominators(h, hh) if exact else pb.plant_denominators(0 * h, 0 * hh)
+    # |1 + beta_p h| of each robust plant on the main and harmonic grids (ones under (31))
+    hx, hhx = (h, hh) if exact else (0 * h, 0 * hh)
+    den, den_h = np.abs(1 + robust.beta * hx), np.abs(1 + robust.beta_harm * hhx)
     v = [float(np.sum(pb.weight * np.abs(s) ** 2) + np.sum(pb.p_harm * np.abs(sh) ** 2))]
     peak = 0.0
-    for s0p, s0hp, wp, dp, dhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, den, den_h):
+    for s0p, s0hp, wp, dp, dhp in zip(robust.s0, robust.s0_harm, robust.weight, den, den_h):
         sp = s0p * (1 - pb.g * h) / dp
         peak = max(peak, float(np.max(np.abs(sp))))
         v.append(float(np.sum(wp * np.abs(sp) ** 2)
@@ -326,20 +361,19 @@ def _ratio_epigraph(xr, xi, beta: np.ndarray, h, h0: np.ndarray):
     return t, cp.SOC(t + ell, cp.vstack([cp.multiply(r, xr), cp.multiply(r, xi), t - ell]), axis=0)
 
 
-def _majorised(pb, k: float, sr, si, shr, shi, h, hh, objective: str):
+def _majorised(pb: RdobDesignProblem, at: tuple[np.ndarray, np.ndarray, np.ndarray], k: float, sr, si, shr, shi,
+               h, hh, objective: str):
     """The PES-variance objective on the exact sensitivity (30), times ``k``, as a
-    majoriser touching it at the linearisation point (:func:`_ratio_epigraph` on every
-    grid point of the nominal and, for ``pes_variance_worst``, the robust plants'
+    majoriser touching it at the linearisation point ``at`` (:func:`_ratio_epigraph` on
+    every grid point of the nominal and, for ``pes_variance_worst``, the robust plants'
     mean); returns ``(objective / k, cones)``."""
     rk = np.sqrt(k)
     rows = [(sr, si, shr, shi, pb.weight, pb.beta, pb.beta_harm)]
     if objective == "pes_variance_worst":
-        if pb.plant_s0 is None:
-            raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
+        robust = pb.robust_plants(objective)
         re, im = _affine(pb.g, h)
         hr, hi = _affine(pb.g_harm, hh)
-        for s0p, s0hp, wp, bp, bhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, pb.plant_beta,
-                                          pb.plant_beta_harm):
+        for s0p, s0hp, wp, bp, bhp in zip(robust.s0, robust.s0_harm, robust.weight, robust.beta, robust.beta_harm):
             rows.append((cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im),
                          cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im),
                          cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi),
@@ -347,8 +381,8 @@ def _majorised(pb, k: float, sr, si, shr, shi, h, hh, objective: str):
     total, cones = 0, []
     for xr, xi, xhr, xhi, w, beta, beta_h in rows:
         a, b = rk * np.sqrt(w), rk * np.sqrt(pb.p_harm)
-        t, cone = _ratio_epigraph(cp.multiply(a, xr), cp.multiply(a, xi), beta, h, pb.at[0])
-        th, cone_h = _ratio_epigraph(cp.multiply(b, xhr), cp.multiply(b, xhi), beta_h, hh, pb.at[1])
+        t, cone = _ratio_epigraph(cp.multiply(a, xr), cp.multiply(a, xi), beta, h, at[0])
+        th, cone_h = _ratio_epigraph(cp.multiply(b, xhr), cp.multiply(b, xhi), beta_h, hh, at[1])
         total = total + cp.sum(t) + cp.sum(th)
         cones += [cone, cone_h]
     return total / (k * len(rows)), cones
@@ -391,18 +425,17 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         # pass is a majorise-minimise step that sees how h moves the denominator (the
         # thin-margin plants' peaks move with it; a frozen |1 + beta h| hid that).
         k = _objective_scale(pb, objective)
-        obj, parts = _majorised(pb, k, sr, si, shr, shi, h, hh, objective)
+        obj, parts = _majorised(pb, pb.at, k, sr, si, shr, shi, h, hh, objective)
         definitions += parts
     elif objective in ("pes_variance", "pes_variance_worst"):
         # Under approximation (31) every denominator is 1: a sum of squares.
         terms = [sr, si, shr, shi]
         weights = [np.sqrt(pb.weight)] * 2 + [np.sqrt(pb.p_harm)] * 2
         if objective == "pes_variance_worst":
-            if pb.plant_s0 is None:
-                raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
+            robust = pb.robust_plants(objective)
             # The mean over the nominal and the listed plants (those worst for the
             # baseline) of the predicted PES variance |S_0,p (1 - g h)|^2 weighted.
-            for s0p, s0hp, wp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight):
+            for s0p, s0hp, wp in zip(robust.s0, robust.s0_harm, robust.weight):
                 terms += [cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im),
                           cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im),
                           cp.multiply(s0hp.real, hr) - cp.multiply(s0hp.imag, hi),
@@ -431,9 +464,9 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         lim = np.full(pb.f_hz.size, 10 ** (peak_db / 20))
         cons["peak_sensitivity_db"] = [cp.SOC(cp.multiply(lim, low) if pb.at is not None else lim,
                                               cp.vstack([sr, si]), axis=0)]
-        if pb.plant_s0 is not None:
+        if pb.robust is not None:
             # and on the robust plants (the thin-margin ones peak far above the nominal)
-            for s0p, low_p in zip(pb.plant_s0, pb.plant_lower_bounds(h)):
+            for s0p, low_p in zip(pb.robust.s0, pb.plant_lower_bounds(h)):
                 spr = cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im)
                 spi = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
                 cons["peak_sensitivity_db"].append(cp.SOC(cp.multiply(lim, low_p) if pb.at is not None else lim,
@@ -444,9 +477,9 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         finite = pb.h_bound < (1.0 if pb.nonnegative else np.inf)
         if np.any(finite):
             cons["mismatch_bound"] = [cp.abs(h[finite]) <= pb.h_bound[finite]]
-    if pb.ym_a is not None and (s3 is not None or speak is not None or share is not None):
-        ya = pb.ym_a + 0j
-        yb = pb.ym_b + 0j
+    if pb.ym is not None and (s3 is not None or speak is not None or share is not None):
+        ya = pb.ym.a + 0j
+        yb = pb.ym.b + 0j
         yr = ya.real + cp.multiply(yb.real, h)
         yi = ya.imag + cp.multiply(yb.imag, h)
         w = np.sqrt(pb.weight) / den
@@ -455,8 +488,8 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
             if s3 is not None:
                 cons["pzt_stroke_3sigma"] = [sigma3 <= s3]
         else:
-            yhr = pb.ym_a_harm.real + cp.multiply(pb.ym_b_harm.real, hh)
-            yhi = pb.ym_a_harm.imag + cp.multiply(pb.ym_b_harm.imag, hh)
+            yhr = pb.ym.a_harm.real + cp.multiply(pb.ym.b_harm.real, hh)
+            yhi = pb.ym.a_harm.imag + cp.multiply(pb.ym.b_harm.imag, hh)
             amp = np.sqrt(2 * pb.p_harm)  # sinusoid amplitude of each harmonic
             # Epigraph form (better conditioned than a sum of norms): |T_ym(f_k)| <= t_k,
             # 3 sigma <= u, sum_k A_k t_k + u <= limit; the 3-sigma limit is then u <= s3
@@ -527,14 +560,14 @@ def evaluate_h(
         "waterbed_amplification_db": float(np.max(20 * np.log10(np.abs(sm) / pb.s_base_mid))),
         "peak_sensitivity_db": float(np.max(20 * np.log10(np.abs(s)))),
         "harmonic_max_abs_s": float(np.max(np.abs(sh))),
-        **(_plant_variances(pb, s, sh, h, hh, exact=exact) if pb.plant_s0 is not None else {}),
+        **(_plant_variances(pb, pb.robust, s, sh, h, hh, exact=exact) if pb.robust is not None else {}),
         "max_h_over_bound": float(np.max(np.abs(h) / pb.h_bound)) if np.any(np.isfinite(pb.h_bound)) else 0.0,
     }
     if "peak_sensitivity_db_plants" in out:
         out["peak_sensitivity_db"] = max(out["peak_sensitivity_db"], out["peak_sensitivity_db_plants"])
-    if pb.ym_a is not None:
-        y = (pb.ym_a + pb.ym_b * h) / den
-        yh = (pb.ym_a_harm + pb.ym_b_harm * hh) / den_h
+    if pb.ym is not None:
+        y = (pb.ym.a + pb.ym.b * h) / den
+        yh = (pb.ym.a_harm + pb.ym.b_harm * hh) / den_h
         if pb.low_band_hz is not None:
             sel = pb.f_hz <= pb.low_band_hz
             out["pzt_low_band_share"] = float(np.max(np.abs(y[sel]) / np.abs(pb.one_minus_s_base[sel])))

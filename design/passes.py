@@ -27,7 +27,7 @@ from design.dualstage import DualStageDesign
 from design.errors import DesignError, InfeasibleError, SolverError
 from design.filters import zero_phase_from_causal
 from design.lti import PeakSearch, freqresp, resolve_peaks
-from design.redesign import LoopResponses, rdob_problem, with_numerator
+from design.redesign import LoopResponses, dob_to_redesign, rdob_problem, with_numerator
 from design.refine import RefineResult, refine_numerator
 
 __all__ = [
@@ -228,7 +228,8 @@ def redesign_data(
             out = np.empty(f_all.size, complex)
             out[~new], out[new] = on_f, freqresp(sys, f_all[new])
             return out
-        responses = [(merged(a, ra), None if b is None else merged(b, rb))
+        # a single-stage set has no PZT response (rb None where b is None)
+        responses = [(merged(a, ra), None if rb is None else merged(b, rb))
                      for (a, b), (ra, rb) in zip(plants, responses)]
         f = f_all
     return RedesignData(
@@ -318,14 +319,19 @@ class LoopStep:
     note: str = ""
 
 
-def _numerator_values(pb: RdobDesignProblem, design: DualStageDesign, loop: Loop) -> tuple[np.ndarray, ...]:
+def _numerator_values(
+    pb: RdobDesignProblem, design: DualStageDesign, loop: Loop
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``h`` of ``design``'s ``loop`` RDOB on the problem's main, harmonic and midway grids."""
-    q = design.dob(loop).q_filter
-    return tuple(np.real(q.h_response(f, design.dt)) for f in (pb.f_hz, pb.f_harm, pb.f_mid))
+    q = dob_to_redesign(design, loop).q_filter
+    h, hh, hm = (np.real(q.h_response(f, design.dt)) for f in (pb.f_hz, pb.f_harm, pb.f_mid))
+    return h, hh, hm
 
 
-def _coefficient_values(pb: RdobDesignProblem, c: np.ndarray) -> tuple[np.ndarray, ...]:
-    return tuple(cosine_basis(f, pb.dt, pb.n_taps) @ c for f in (pb.f_hz, pb.f_harm, pb.f_mid))
+def _coefficient_values(pb: RdobDesignProblem, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``h`` of the cosine coefficients ``c`` on the problem's main, harmonic and midway grids."""
+    h, hh, hm = (cosine_basis(f, pb.dt, pb.n_taps) @ c for f in (pb.f_hz, pb.f_harm, pb.f_mid))
+    return h, hh, hm
 
 
 def _violations(values: dict[str, float], limits: QLimits, tol: float = 1e-3) -> list[str]:
@@ -422,6 +428,7 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
                     best, best_obj, best_exact = res, obj, exact
                 if not improved:
                     break
+            assert best is not None  # MAX_PASSES >= 1 and a first pass either raises or sets it
             steps.append(LoopStep(loop, sweep, pb0, best, exact=best_exact, start=began, passes=k + 1,
                                   approx=None if approx is None else approx.achieved, note=stopped))
             design = with_numerator(design, loop, best.coefficients, name)
@@ -448,7 +455,7 @@ def refine_design(data: RedesignData, settings: RedesignSettings, start: DualSta
         loops = tuple(x for x in settings.loops if x in settings.refine_loops)
     for loop in loops:
         pb = loop_problem(data, settings, design, loop, reference=baseline)
-        dob = design.dob(loop)
+        dob = dob_to_redesign(design, loop)
         res = refine_numerator(
             pb, _numerator_values(pb, design, loop), order=settings.refine_order, r_max=settings.refine_pole_radius,
             limits=data.limits_for(loop), objective=settings.objective, max_iter=settings.refine_max_iter,

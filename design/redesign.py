@@ -11,15 +11,16 @@ from typing import Literal
 import control
 import numpy as np
 
-from design.convex import RdobDesignProblem, fir_from_coefficients
+from design.convex import RdobDesignProblem, RobustPlants, StrokeTransfer, fir_from_coefficients
 from design.dualstage import DualStageDesign
+from design.errors import DesignError
 from design.filters import ZeroPhaseFilter
 from design.grids import midway_grid
 from design.loop import sensitivity
 from design.lti import freqresp
 from design.rdob import DisturbanceObserver
 
-__all__ = ["LoopResponses", "rdob_problem", "with_numerator"]
+__all__ = ["LoopResponses", "dob_to_redesign", "rdob_problem", "with_numerator"]
 
 
 class LoopResponses:
@@ -81,6 +82,16 @@ def _g(dob: DisturbanceObserver, f: np.ndarray, dt: float) -> np.ndarray:
     return (1 - q.alpha_n) * E / (1 - q.alpha_n * q.q_response(f, dt) * E)
 
 
+def dob_to_redesign(design: DualStageDesign, loop: Literal["vcm", "pzt"]) -> DisturbanceObserver:
+    """The RDOB of ``loop`` whose Q numerator a redesign replaces; a :class:`DesignError`
+    when the design has none there."""
+    dob = design.dob(loop)
+    if dob is None:
+        raise DesignError(f"the design has no RDOB on the {loop} loop to redesign: give that loop an RDOB "
+                          "or leave it out of the loops redesigned")
+    return dob
+
+
 def rdob_problem(
     design: DualStageDesign,
     loop: Literal["vcm", "pzt"],
@@ -108,9 +119,7 @@ def rdob_problem(
     the robust objective bounds (their ``S_0`` on the grid and at the harmonics).
     """
     dt = design.dt
-    dob = design.dob(loop)
-    if dob is None:
-        raise ValueError(f"the design has no RDOB on the {loop} loop to redesign")
+    dob = dob_to_redesign(design, loop)
     q = dob.q_filter
     m = q.rel_degree
 
@@ -175,18 +184,13 @@ def rdob_problem(
             s0p, gp = parts(r, "main")[:2]
             s0hp, ghp = parts(r_h, "harm")[:2]
             rows.append((s0p, s0hp, w, beta(r, s0p, gp), beta(r_h, s0hp, ghp)))
-        robust = tuple(np.array([x[k] for x in rows]) for k in range(5))
-    dual = nominal.dual
+        robust = RobustPlants(*(np.array([x[k] for x in rows]) for k in range(5)))
     return RdobDesignProblem(
         f_hz=f, dt=dt, g=g, s0=s0, weight=weight, f_harm=harmonics_hz, g_harm=gh, s0_harm=s0h, p_harm=rro_power,
         f_mid=f_mid, g_mid=gm, s0_mid=s0m, s_base_mid=s_base_mid, h_bound=bound, n_taps=n_taps,
-        ym_a=a if dual else None, ym_b=b if dual else None,
-        ym_a_harm=ah if dual else None, ym_b_harm=bh if dual else None,
-        low_band_hz=low_band_hz, one_minus_s_base=(1 - ref.sensitivity()) if low_band_hz is not None else None,
-        nonnegative=nonnegative, beta=beta_f, beta_mid=beta_m, beta_harm=beta_h,
-        plant_s0=None if robust is None else robust[0], plant_s0_harm=None if robust is None else robust[1],
-        plant_weight=None if robust is None else robust[2], plant_beta=None if robust is None else robust[3],
-        plant_beta_harm=None if robust is None else robust[4],
+        beta=beta_f, beta_mid=beta_m, beta_harm=beta_h, one_minus_s_base=1 - ref.sensitivity(),
+        ym=StrokeTransfer(a, b, ah, bh) if nominal.dual else None,
+        low_band_hz=low_band_hz, nonnegative=nonnegative, robust=robust,
     )
 
 
@@ -195,7 +199,7 @@ def with_numerator(
 ) -> DualStageDesign:
     """The design with the RDOB numerator ``h`` of ``loop`` set to the FIR of the
     cosine coefficients ``c``, or to the given zero-phase filter."""
-    dob = design.dob(loop)
+    dob = dob_to_redesign(design, loop)
     if isinstance(c, ZeroPhaseFilter):
         h = c
     else:

@@ -132,8 +132,10 @@ def _initial(order: int, r_max: float, f_peak_hz: float, dt: float, lowpass: boo
 
 
 def _ipopt(nlp: dict, x0, lbx, ubx, lbg, ubg, max_iter: int, *, warm: bool = False):
-    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8,
-            "ipopt.acceptable_tol": 1e-5, "ipopt.sb": "yes", "ipopt.hessian_approximation": "limited-memory"}
+    opts: dict[str, float | str] = {
+        "ipopt.print_level": 0, "print_time": 0, "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8,
+        "ipopt.acceptable_tol": 1e-5, "ipopt.sb": "yes", "ipopt.hessian_approximation": "limited-memory",
+    }
     if warm:
         # Started at a feasible point with active constraints: do not push it off them.
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-9,
@@ -222,9 +224,9 @@ def _exact_parts(pb: RdobDesignProblem, h, hh, hm):
     sh2 = ratio2(pb.s0_harm, -pb.s0_harm * pb.g_harm, pb.beta_harm, hh)
     sm2 = ratio2(pb.s0_mid, -pb.s0_mid * pb.g_mid, pb.beta_mid, hm)
     t2 = th2 = None
-    if pb.ym_a is not None:
-        t2 = ratio2(pb.ym_a + 0j, pb.ym_b + 0j, pb.beta, h)
-        th2 = ratio2(pb.ym_a_harm + 0j, pb.ym_b_harm + 0j, pb.beta_harm, hh)
+    if pb.ym is not None:
+        t2 = ratio2(pb.ym.a + 0j, pb.ym.b + 0j, pb.beta, h)
+        th2 = ratio2(pb.ym.a_harm + 0j, pb.ym.b_harm + 0j, pb.beta_harm, hh)
     return s2, sh2, sm2, t2, th2
 
 
@@ -255,19 +257,15 @@ def refine_numerator(
 
     variance = objective in ("pes_variance", "pes_variance_worst")
     key = objective if variance else "harmonic_max_abs_s"
-    if objective == "pes_variance_worst" and pb.plant_s0 is None:
-        raise ValueError("objective 'pes_variance_worst' needs the problem's plant_s0")
     x = ca.SX.sym("x", start.x.size)
     h, hh, hm = (_h_expr(x, order, 2 * np.pi * f * pb.dt) for f in grids)
     s2, sh2, sm2, t2, th2 = _exact_parts(pb, h, hh, hm)
     # each robust plant's |S|^2 on the grid and at the harmonics, exact (30), where the
     # objective or the peak limit needs them
     plant_parts = []
-    if pb.plant_s0 is not None and (objective == "pes_variance_worst" or peak_sensitivity_db is not None):
-        P = pb.plant_s0.shape[0]
-        betas = (pb.plant_beta, pb.plant_beta_harm) if pb.plant_beta is not None else (
-            np.zeros((P, pb.g.size)), np.zeros((P, pb.g_harm.size)))
-        for s0p, s0hp, wp, bp, bhp in zip(pb.plant_s0, pb.plant_s0_harm, pb.plant_weight, *betas):
+    robust = pb.robust_plants(objective) if objective == "pes_variance_worst" else pb.robust
+    if robust is not None and (objective == "pes_variance_worst" or peak_sensitivity_db is not None):
+        for s0p, s0hp, wp, bp, bhp in zip(robust.s0, robust.s0_harm, robust.weight, robust.beta, robust.beta_harm):
             sp2, shp2, _, _, _ = _exact_parts(replace(pb, s0=s0p, s0_harm=s0hp, beta=bp, beta_harm=bhp), h, hh, hm)
             plant_parts.append((wp, sp2, shp2))
     scale = 1.0 / max(conv[key] ** (1 if variance else 2), 1e-30)

@@ -198,7 +198,7 @@ def test_robust_objective_does_not_worsen_the_worst_plants():
     data["validation"]["revolutions"] = 10
     b = build(parse_problem(data, str(path)), str(path))
     design, (step,) = convex_redesign(*_inputs(b), b.candidates[b.baseline_name], "c")
-    assert step.problem.plant_s0.shape[0] == 3
+    assert step.problem.robust is not None and step.problem.robust.count == 3
     assert step.exact["pes_variance_worst"] <= step.start["pes_variance_worst"] * (1 + 1e-9)
     assert step.exact["pes_variance_max"] >= step.exact["pes_variance_worst"]
 

@@ -13,6 +13,7 @@ from design.grids import midway_grid
 from design.h2 import H2Limit
 from design.lti import db
 from design.passes import RedesignData, RedesignSettings
+from design.redesign import dob_to_redesign
 from validation import plots
 from validation.report import Page
 
@@ -24,7 +25,7 @@ def redesign_sections(data: RedesignData, settings: RedesignSettings, designs: d
                       nrpe: dict[str, float | None]) -> list[Callable[[Page], None]]:
     """The report sections of a redesign, each a function of the page."""
     dt = designs[baseline].dt
-    period = designs[baseline].dob(settings.loops[0]).q_filter.period
+    period = dob_to_redesign(designs[baseline], settings.loops[0]).q_filter.period
 
     def sensitivity(page: Page) -> None:
         page.heading("Sensitivity of the baseline and the candidates, nominal plant")
