@@ -14,6 +14,7 @@ from typing import Literal
 import control
 import numpy as np
 
+from design.errors import DesignError
 from design.filters import NotchSpec, notch_bank
 from design.lqg_ltr import LtrDesign
 from design.lti import close_plant, freqresp, gain, series
@@ -88,11 +89,16 @@ class DualStageDesign:
             raise ValueError(f"loop must be 'vcm' or 'pzt', got {loop!r}")
         return self.vcm_dob if loop == "vcm" else self.pzt_dob
 
-    def bare_controller(self, which: str) -> control.StateSpace:
+    def bare_controller(self, which: Literal["vcm", "pzt"]) -> control.StateSpace:
         """``C_v`` or ``C_m`` without RDOB, built once."""
         key = f"{which}0"
         if key not in self._cache:
-            self._cache[key] = (self.vcm if which == "vcm" else self.pzt).ss()
+            if which not in ("vcm", "pzt"):
+                raise ValueError(f"which must be 'vcm' or 'pzt', got {which!r}")
+            ctl = self.vcm if which == "vcm" else self.pzt
+            if ctl is None:
+                raise DesignError("a single-stage design has no PZT controller C_m")
+            self._cache[key] = ctl.ss()
         return self._cache[key]
 
     def vcm_controller(self) -> control.StateSpace:
@@ -215,23 +221,21 @@ class DualStageDesign:
         [A], PZT input [V] (the last rows zero for single stage).
         """
         k = self.controller_side()
-        if self.dual_stage:
-            if pzt_plant is None:
-                raise ValueError("a dual-stage closed loop needs a PZT plant")
-            plant = control.append(control.ss(vcm_plant), control.ss(pzt_plant))
-        else:
-            plant = control.ss(vcm_plant)
-        A, B, C, D = close_plant(k, plant)  # rows: u_v + d_f, (u_m), pes, u_v
-        if self.dual_stage:
-            # pes, the PZT displacement (the PZT plant's output), u_v, u_m
-            nv = vcm_plant.nstates
-            ym = np.zeros((1, A.shape[0]))
-            ym[0, nv : nv + pzt_plant.nstates] = np.asarray(pzt_plant.C, float)[0]
-            C = np.vstack([C[2:3], ym, C[3:4], C[1:2]])
-            D = np.vstack([D[2:3], np.zeros((1, 3)), D[3:4], D[1:2]])
-        else:
+        if not self.dual_stage:
+            A, B, C, D = close_plant(k, control.ss(vcm_plant))  # rows: u_v + d_f, pes, u_v
             # pes, (pzt displacement = 0), u_v, (pzt input = 0)
             z, zd = np.zeros((1, A.shape[0])), np.zeros((1, 3))
             C = np.vstack([C[1:2], z, C[2:3], z])
             D = np.vstack([D[1:2], zd, D[2:3], zd])
+            return control.ss(A, B, C, D, self.dt)
+        if pzt_plant is None:
+            raise ValueError("a dual-stage closed loop needs a PZT plant")
+        plant = control.append(control.ss(vcm_plant), control.ss(pzt_plant))
+        A, B, C, D = close_plant(k, plant)  # rows: u_v + d_f, u_m, pes, u_v
+        # pes, the PZT displacement (the PZT plant's output), u_v, u_m
+        nv = vcm_plant.nstates
+        ym = np.zeros((1, A.shape[0]))
+        ym[0, nv : nv + pzt_plant.nstates] = np.asarray(pzt_plant.C, float)[0]
+        C = np.vstack([C[2:3], ym, C[3:4], C[1:2]])
+        D = np.vstack([D[2:3], np.zeros((1, 3)), D[3:4], D[1:2]])
         return control.ss(A, B, C, D, self.dt)
