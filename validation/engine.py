@@ -15,7 +15,7 @@ import control
 import numpy as np
 
 from design.dualstage import DualStageDesign
-from design.plants import PlantCase, discretize
+from design.plants import ModalPlant, PlantCase, discretize
 from design.rdob import DisturbanceObserver
 from validation._kernels import simulate_chunks
 from validation.disturbances import Disturbances
@@ -23,6 +23,15 @@ from validation.disturbances import Disturbances
 __all__ = ["SimulationResult", "simulate", "skip_samples"]
 
 LANES = 4  # cases a chunk is padded to a multiple of (one AVX2 vector of doubles)
+
+# The kernel's arguments, spelled out so that a call's argument count is checked
+# statically: a plant set in compressed rows (ptr, cols, A_nz, B, C), a controller
+# (A, B, C, D) and an RDOB (on, its inverse's A, B, C, D, alpha^N, m, then the two
+# filters' numerator, denominator and delay).
+PlantSetArrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+SisoArrays = tuple[np.ndarray, np.ndarray, np.ndarray, float]
+RdobArrays = tuple[bool, np.ndarray, np.ndarray, np.ndarray, float, float, int,
+                   np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, int]
 
 
 @dataclass(frozen=True)
@@ -48,7 +57,7 @@ def skip_samples(dt: float, skip_s: float = 10e-3) -> int:
     return int(np.ceil(skip_s / dt - 1e-9))
 
 
-def _siso(sys: control.StateSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def _siso(sys: control.StateSpace) -> SisoArrays:
     A = np.ascontiguousarray(np.asarray(sys.A, float).reshape(sys.nstates, sys.nstates))
     B = np.ascontiguousarray(np.asarray(sys.B, float).reshape(sys.nstates))
     C = np.ascontiguousarray(np.asarray(sys.C, float).reshape(sys.nstates))
@@ -58,7 +67,7 @@ def _siso(sys: control.StateSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return A, B, C, D
 
 
-def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, ...]:
+def _stack(plants: list[control.StateSpace]) -> PlantSetArrays:
     """Per-case plant matrices, case index last; ``A`` in compressed rows over the
     union of the cases' sparsity patterns: ``(ptr, cols, A_nz, B, C)``."""
     n = plants[0].nstates
@@ -76,7 +85,7 @@ def _stack(plants: list[control.StateSpace]) -> tuple[np.ndarray, ...]:
             np.ascontiguousarray(C))
 
 
-def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> tuple:
+def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> RdobArrays:
     if dob is None:
         one = np.ones(1)
         return (False, np.zeros((1, 1)), np.zeros(1), np.zeros(1), 0.0, 0.0, 1, one, one, 1, one, one, 0)
@@ -84,8 +93,16 @@ def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> tuple:
     q = dob.q_filter
     if q.form != "corrected":
         raise ValueError("the simulator implements the Q filter that satisfies identity (28)")
-    nq, dq, Dq, nh, dh, Dh = (np.ascontiguousarray(x) if isinstance(x, np.ndarray) else x for x in q.implementation())
-    return (True, A, B, C, D, q.alpha_n, q.rel_degree, nq, dq, Dq, nh, dh, Dh)
+    nq, dq, Dq, nh, dh, Dh = q.implementation()
+    contiguous = np.ascontiguousarray
+    return (True, A, B, C, D, q.alpha_n, q.rel_degree, contiguous(nq), contiguous(dq), Dq, contiguous(nh),
+            contiguous(dh), Dh)
+
+
+def _pzt(case: PlantCase) -> ModalPlant:
+    if case.pzt is None:
+        raise ValueError(f"a dual-stage candidate needs a PZT plant in every case; case {case.label!r} has none")
+    return case.pzt
 
 
 def simulate(
@@ -124,11 +141,9 @@ def simulate(
     vcm_plants = _stack(pv)
     has_pzt = design.dual_stage
     if has_pzt:
-        if any(c.pzt is None for c in cases):
-            raise ValueError("a dual-stage candidate needs a PZT plant in every case")
-        pm = [discretize(c.pzt, dt) for c in run_cases]
+        pm = [discretize(_pzt(c), dt) for c in run_cases]
         pzt_plants = _stack(pm)
-        dc = float(abs(replace(cases[0].pzt, loop_gain=1.0).response_s(np.array([1e-9]))[0]))
+        dc = float(abs(replace(_pzt(cases[0]), loop_gain=1.0).response_s(np.array([1e-9]))[0]))
         u_lim = stroke_limit_track / dc if np.isfinite(stroke_limit_track) else np.inf
     else:
         zero = np.zeros((1, len(run_cases)))
@@ -154,7 +169,8 @@ def simulate(
     stats = np.zeros((10, len(run_cases)))
     stats[0] = -np.inf
     stats[1] = np.inf
-    rec = [np.zeros((max(record, 1), n_keep_end)) for _ in range(4)]
+    rec_shape = (max(record, 1), n_keep_end)
+    rec = (np.zeros(rec_shape), np.zeros(rec_shape), np.zeros(rec_shape), np.zeros(rec_shape))  # pes, pzt, uv, um
     simulate_chunks(
         chunks, bounds,
         np.ascontiguousarray(dist.force_A[:n_keep_end]), np.ascontiguousarray(dist.output_track[:n_keep_end]),
