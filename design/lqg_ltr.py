@@ -79,7 +79,7 @@ def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, what: str)
         X = sla.solve_discrete_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise SolverError(f"{what}: the DARE has no stabilising solution ({exc})", "failed") from exc
-    scale = max(np.linalg.norm(Q), 1e-300)
+    scale = max(float(np.linalg.norm(Q)), 1e-300)
     best, best_res = X, np.linalg.norm(_dare_residual(A, B, Q, R, X))
     for _ in range(8):
         K = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
@@ -94,7 +94,7 @@ def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, what: str)
         if not np.isfinite(res) or res >= best_res:
             break
         X, best, best_res = Xn, Xn, res
-    if not np.all(np.isfinite(best)) or best_res > 1e-8 * max(np.linalg.norm(best), scale):
+    if not np.all(np.isfinite(best)) or best_res > 1e-8 * max(float(np.linalg.norm(best)), scale):
         raise SolverError(
             f"{what}: DARE residual {best_res:.2e} relative to {np.linalg.norm(best):.2e} is too large",
             "inaccurate",

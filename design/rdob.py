@@ -215,7 +215,7 @@ def relative_degree(plant: control.StateSpace) -> int:
     v = B
     scale = np.linalg.norm(C) * np.linalg.norm(B) + 1e-300
     for m in range(1, A.shape[0] + 1):
-        if abs((C @ v).item()) > 1e-12 * scale * max(1.0, np.linalg.norm(A)) ** (m - 1):
+        if abs((C @ v).item()) > 1e-12 * scale * max(1.0, float(np.linalg.norm(A))) ** (m - 1):
             return m
         v = A @ v
     raise DesignError("the plant model has no finite relative degree (its response is zero)")

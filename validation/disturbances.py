@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from importlib import resources
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import scipy.signal as sig
@@ -33,8 +33,8 @@ __all__ = [
     "flutter_discrete",
 ]
 
-SOURCES = ("sensor_noise", "force", "flutter", "rro")
 Source = Literal["sensor_noise", "force", "flutter", "rro"]
+SOURCES: tuple[Source, ...] = get_args(Source)
 
 
 @dataclass(frozen=True)

@@ -78,8 +78,13 @@ def stability_sweep(
     """Spectral radius on every case, in parallel processes with one BLAS thread each."""
     digest = design_digest(design)
     keys = [("stability", digest, c.vcm, c.pzt if design.dual_stage else None, dt) for c in cases]
-    out: list[CaseStability | None] = [cache.get(k) if cache is not None else None for k in keys]
-    todo = [i for i, v in enumerate(out) if v is None]
+    found: dict[int, CaseStability] = {}  # by case index: the cache's hits, then the computed
+    if cache is not None:
+        for i, key in enumerate(keys):
+            hit = cache.get(key)
+            if hit is not None:
+                found[i] = hit
+    todo = [i for i in range(len(cases)) if i not in found]
     if todo:
         if jobs > 1 and len(todo) > 1:
             res = Parallel(n_jobs=jobs)(delayed(_one)(design, cases[i], dt) for i in todo)
@@ -87,7 +92,8 @@ def stability_sweep(
             res = [_one(design, cases[i], dt) for i in todo]
         for i, r in zip(todo, res):
             r = CaseStability(cases[i].label, r.spectral_radius, r.states, r.note)
-            out[i] = r
+            found[i] = r
             if cache is not None:
                 cache.put(keys[i], r)
-    return tuple(CaseStability(c.label, o.spectral_radius, o.states, o.note) for c, o in zip(cases, out))
+    return tuple(CaseStability(c.label, found[i].spectral_radius, found[i].states, found[i].note)
+                 for i, c in enumerate(cases))
