@@ -31,8 +31,10 @@ chromium:
 	  fi; \
 	fi
 
+# ruff over everything; mypy over the files [tool.mypy] lists in pyproject.toml
 lint: $(STAMP)
 	$(BIN)/ruff check design validation dualservo tests benchmarks
+	$(BIN)/mypy
 
 docs: $(STAMP)
 	$(BIN)/python -m dualservo.docs > docs/problems.md
