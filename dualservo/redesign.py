@@ -149,6 +149,8 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         "refined": [_refine_record(x) for x in refinements],
         "grid_points": int(data.f.size),
         "targets": baseline_ratios(judged.candidates, base_name),
+        # as stated (the convex problems solve them backed off); the report draws them
+        "limits": dict(problem_limits(p).items()),
     }
     nrpe = {c["name"]: c["metrics"]["nrpe_3sigma_pct"] for c in judged.candidates}
     sections = redesign_sections(data, settings, designs, base_name, bode, h2, record, nrpe)
