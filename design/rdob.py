@@ -123,7 +123,8 @@ class RdobQ:
         zN = np.exp(-1j * w * N)
         if self.form == "as_printed":
             return (1 - aN * np.exp(-1j * w * (N - m))) / (1 - aN * zN)
-        return (1 - aN) * self.h_response(f_hz, dt) * np.exp(-1j * w * (N - m)) / (1 - aN * self.q_response(f_hz, dt) * zN)
+        num = (1 - aN) * self.h_response(f_hz, dt) * np.exp(-1j * w * (N - m))
+        return num / (1 - aN * self.q_response(f_hz, dt) * zN)
 
     def one_minus_zmq(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
         """``1 - z^-m Q`` (the factor the RDOB puts into the sensitivity, eq. (28), (31))."""
@@ -214,7 +215,7 @@ def relative_degree(plant: control.StateSpace) -> int:
     v = B
     scale = np.linalg.norm(C) * np.linalg.norm(B) + 1e-300
     for m in range(1, A.shape[0] + 1):
-        if abs((C @ v).item()) > 1e-12 * scale * max(1.0, np.linalg.norm(A)) ** (m - 1):
+        if abs((C @ v).item()) > 1e-12 * scale * max(1.0, float(np.linalg.norm(A))) ** (m - 1):
             return m
         v = A @ v
     raise DesignError("the plant model has no finite relative degree (its response is zero)")
