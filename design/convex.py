@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field, replace
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import cvxpy as cp
 import numpy as np
@@ -87,7 +87,10 @@ class QLimits:
 
     def without(self, name: str) -> QLimits:
         """The same limits with ``name`` dropped."""
-        return replace(self, **{name: None})
+        if name not in self.NAMES:
+            raise ValueError(f"no limit named {name!r}; the limits are {', '.join(self.NAMES)}")
+        dropped: dict[str, Any] = {name: None}
+        return replace(self, **dropped)
 
     def solved(self, name: str) -> float | None:
         """The limit ``name`` as the problem imposes it: backed off, and in the problem's
@@ -113,6 +116,7 @@ class QLimits:
             if name not in values:
                 continue
             lim = self.solved(name)
+            assert lim is not None  # items() lists the limits imposed
             v = values[name] / 100 if name.endswith("_pct") else values[name]
             if v > lim + tol * max(1.0, abs(lim)):
                 out.append(name)

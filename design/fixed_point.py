@@ -56,7 +56,9 @@ __all__ = [
 ]
 
 Format = Literal["float", "q15", "q31"]
-FIXED_POINT_BITS = {"q15": 15, "q31": 31}
+FixedFormat = Literal["q15", "q31"]
+FIXED_POINT_BITS: dict[FixedFormat, int] = {"q15": 15, "q31": 31}
+FORMATS: tuple[Format, ...] = ("float", "q15", "q31")
 # A block whose sections reproduce its filters.json realisation worse than this is refused.
 _CONVERSION_TOLERANCE = 1e-6
 
@@ -231,7 +233,8 @@ class RdobBlock:
         return _fir_response(self.taps("q", fmt), f_hz, dt) * self.q_den.response(f_hz, dt, fmt)
 
     def h_response(self, f_hz: np.ndarray, dt: float, fmt: Format = "float") -> np.ndarray:
-        if self.h_taps is None:
+        """``n_h / d_h`` (the causal, delayed numerator ``h``; ``q`` where there is none)."""
+        if self.h_taps is None or self.h_den is None:
             return self.q_response(f_hz, dt, fmt)
         return _fir_response(self.taps("h", fmt), f_hz, dt) * self.h_den.response(f_hz, dt, fmt)
 
@@ -277,12 +280,13 @@ def _zpk_sections(z: np.ndarray, p: np.ndarray, k: float) -> tuple[float, np.nda
     """``(gain, sections)`` of ``k prod(z - z_i)/prod(z - p_i)`` with ``len(z) == len(p)``."""
     # roots that are exactly 0 come back as ~1e-20 (ss2zpk) or, double, ~1e-8 (np.roots); a
     # root below 1e-7 changes a coefficient by less than a Q31 step, so it is made 0 and cancels
-    z, p = ([0j if abs(r) < 1e-7 else complex(r) for r in np.asarray(v, complex)] for v in (z, p))
+    zl, pl = ([0j if abs(r) < 1e-7 else complex(r) for r in np.asarray(v, complex)] for v in (z, p))
     # a zero and a pole both exactly at the origin cancel; they would only make unit sections
-    while 0 in z and 0 in p:
-        z.remove(0)
-        p.remove(0)
-    if not p:
+    while 0 in zl and 0 in pl:
+        zl.remove(0)
+        pl.remove(0)
+    z, p = np.array(zl, complex), np.array(pl, complex)
+    if not pl:
         return float(k), np.array([[1.0, 0.0, 0.0, 0.0, 0.0]])
     sos = sig.zpk2sos(np.array(z), np.array(p), k)
     return _normalise_sections(sos)
@@ -407,7 +411,7 @@ def _sos_block(name: str, block: dict) -> SosBlock:
     elif kind == "tf":
         z, p, k, extra = _tf_zpk(block["num"], block["den"])
     elif kind == "fir":
-        z, p, k, extra = _tf_zpk(_fir_taps(block), [1.0])
+        z, p, k, extra = _tf_zpk(_fir_taps(block), np.ones(1))
     else:
         raise FirmwareError(
             f"block {name}: unknown realisation {kind!r}; expected 'ss', 'tf', 'sos' or 'fir'"
@@ -513,12 +517,13 @@ def _exported_block(label: str, name: str, block: dict, grid: np.ndarray) -> Sos
         _check_block(label, fw, block, grid)
         return fw
     first: FirmwareError | None = None
-    for fw in _rdob_blocks(name, block):
+    for rdob in _rdob_blocks(name, block):
         try:
-            _check_block(label, fw, block, grid)
-            return fw
+            _check_block(label, rdob, block, grid)
+            return rdob
         except FirmwareError as exc:
             first = first or exc
+    assert first is not None  # _rdob_blocks gives at least one form
     raise first
 
 
@@ -572,7 +577,7 @@ def block_grid(dt: float, blocks: Mapping[str, SosBlock | RdobBlock]) -> np.ndar
         for sos_blk in (
             [blk] if isinstance(blk, SosBlock) else [b for b in (blk.q_den, blk.h_den) if b]
         ):
-            for fmt in ("float", *FIXED_POINT_BITS):
+            for fmt in FORMATS:
                 for b0, b1, b2, a1, a2 in sos_blk.coefficients(fmt)[1]:
                     roots += [
                         np.roots([b0, b1, b2]) if (b0 or b1) else np.array([]),

@@ -13,6 +13,7 @@ import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
@@ -35,7 +36,7 @@ from design.loop import sensitivity
 from design.lti import db, freqresp
 from design.margins import margins
 from design.plants import ModalPlant, PlantCase, discretize
-from design.rdob import equivalent_controller_response
+from design.rdob import DisturbanceObserver, equivalent_controller_response
 from validation.stability import design_digest
 
 __all__ = ["quantisation_effects", "quantisation_key"]
@@ -84,7 +85,9 @@ class _Quantised:
         """
         d, dt = self.design, self.design.dt
         out = {}
-        for key, prefix, dob in (("cv", "vcm", d.vcm_dob), ("cm", "pzt", d.pzt_dob)):
+        loops: tuple[tuple[str, Literal["vcm", "pzt"], DisturbanceObserver | None], ...] = (
+            ("cv", "vcm", d.vcm_dob), ("cm", "pzt", d.pzt_dob))
+        for key, prefix, dob in loops:
             if key not in parts or (key == "cm" and not d.dual_stage):
                 continue
             c0 = (
@@ -289,7 +292,7 @@ def quantisation_effects(
     pv_sys = discretize(vcm_plant, dt)
     pm_sys = discretize(pzt_plant, dt) if pzt_plant is not None else None
     base = sensitivity_grid(dt, period)
-    out = {
+    out: dict[str, Any] = {
         "method": "coefficient quantisation only (no signal round-off), formats as in filters.h; "
         "S by eq. (8) with each controller's response times its blocks' H_q/H "
         "(an RDOB Q plus H_q - H)",
