@@ -22,6 +22,7 @@ __all__ = [
     "Problem",
     "load_problem",
     "parse_problem",
+    "read_problem_data",
 ]
 
 
@@ -128,7 +129,9 @@ class PlantSetSpec(_Strict):
     """Which plants every candidate is judged on (the benchmark's Ver.2 set by default)."""
 
     variations: Literal["ver2", "nominal"] = Field("ver2", description="NSS Ver.2 18-plant set, or nominal only")
-    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field([1.0, 1.1, 0.9], description="loop-gain multipliers [-]")
+    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
+        [1.0, 1.1, 0.9], description="loop-gain multipliers [-]"
+    )
 
 
 class NotchParams(_Strict):
@@ -138,7 +141,9 @@ class NotchParams(_Strict):
     freq_hz: PositiveFloat = Field(description="zero (centre) frequency w_z/2pi [Hz], below Nyquist")
     zeta_zero: NonNegFloat = Field(description="zero damping [-]")
     zeta_pole: PositiveFloat = Field(description="pole damping [-]")
-    pole_freq_hz: PositiveFloat | None = Field(None, description="pole frequency w_p/2pi [Hz]; default freq_hz (a notch)")
+    pole_freq_hz: PositiveFloat | None = Field(
+        None, description="pole frequency w_p/2pi [Hz]; default freq_hz (a notch)"
+    )
 
 
 class LtrSpec(_Strict):
@@ -222,8 +227,8 @@ class ValidationSpec(_Strict):
     seed: int = Field(1, description="seed of the disturbance realisation (numpy SeedSequence) [-]")
     extra_seeds: Annotated[list[int], Field(max_length=64)] = Field(
         default_factory=list,
-        description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the headline "
-        "metrics stay those of `seed`",
+        description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the "
+        "headline metrics stay those of `seed`",
     )
     sources: list[Literal["sensor_noise", "force", "flutter", "rro"]] = Field(
         ["sensor_noise", "force", "flutter", "rro"], description="disturbance sources switched on"
@@ -336,7 +341,9 @@ class Problem(_Strict):
     plant: PlantSpec = Field(default_factory=PlantSpec)
     plant_set: PlantSetSpec = Field(default_factory=PlantSetSpec)
     design: DesignSpec = Field(default_factory=DesignSpec)
-    candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(description="at least one, exactly one baseline")
+    candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(
+        description="at least one, exactly one baseline"
+    )
     validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
     redesign: RedesignSpec | None = Field(None, description="the convex redesign (kind redesign)")
     constraints: list[ConstraintSpec] = Field(default_factory=list, description="checked on every candidate")
@@ -389,13 +396,16 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
         if c.vcm_rdob and p.design.vcm_rdob is None:
             errors.append((f"candidates.{c.name}", "vcm_rdob = true needs a [design.vcm_rdob] section"))
         if c.pzt_rdob and (p.design.pzt_rdob is None or c.stages != "dual"):
-            errors.append((f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]"))
+            errors.append(
+                (f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]")
+            )
     if p.validation is not None:
         n = p.validation.revolutions * p.timing.sectors
         kept = (n - int(np.ceil(10e-3 / dt - 1e-9))) // p.timing.sectors
         if kept < 2:
-            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} whole "
-                           "revolutions after the first 10 ms are discarded; at least 2 are needed for RPE and NRPE"))
+            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} "
+                           "whole revolutions after the first 10 ms are discarded; at least 2 are needed for RPE "
+                           "and NRPE"))
     if p.redesign is not None:
         r = p.redesign
         if len(set(r.loops)) != len(r.loops):
@@ -404,14 +414,18 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
             errors.append(("redesign.refine_loops", f"{r.refine_loops} is not a subset of loops {r.loops}"))
         for loop in r.loops:
             if getattr(p.design, f"{loop}_rdob") is None:
-                errors.append(("redesign.loops", f"redesigning the {loop} loop needs a [design.{loop}_rdob] to start from"))
+                errors.append(
+                    ("redesign.loops", f"redesigning the {loop} loop needs a [design.{loop}_rdob] to start from")
+                )
         base = next((c for c in p.candidates if c.role == "baseline"), None)
         for c in p.candidates:
             if c.source == "refined" and not r.refine:
                 errors.append((f"candidates.{c.name}", "source = 'refined' needs redesign.refine = true"))
             if c.source != "design" and base is not None and (c.stages, c.vcm_rdob, c.pzt_rdob) != (
                     base.stages, base.vcm_rdob, base.pzt_rdob):
-                errors.append((f"candidates.{c.name}", "a convex or refined candidate has the baseline's stages and RDOBs"))
+                errors.append(
+                    (f"candidates.{c.name}", "a convex or refined candidate has the baseline's stages and RDOBs")
+                )
         if r.low_band_hz >= nyq:
             errors.append(("redesign.low_band_hz", f"{r.low_band_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
         N = p.timing.sectors
@@ -497,13 +511,42 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     return _merge(_read_toml(base_path, seen + (base_path,)), data)
 
 
-def load_problem(path: str | Path) -> Problem:
-    """Read and validate a problem file.
+def read_problem_data(path: str | Path) -> dict:
+    """A problem file's data with ``extends`` resolved, not yet validated.
 
-    ``extends = "other.toml"`` starts from another problem (relative path): its tables
-    are merged key by key with this file's, its ``[[assumptions]]`` by their ``key``,
-    and this file's other values replace its.
+    ``extends = "other.toml"`` starts from another problem (a path relative to the
+    file): its tables are merged key by key with this file's, its ``[[assumptions]]``
+    by their ``key``, and this file's other values replace its; the chain is followed
+    to its root (at most 8 files deep) and ``extends`` itself is removed. The result is
+    what :func:`parse_problem` validates, and can be edited and written back as TOML as
+    a self-contained problem.
+
+    Parameters
+    ----------
+    path : str or Path
+        The problem file.
+
+    Returns
+    -------
+    dict
+        The parsed TOML document, every base merged in.
+
+    Raises
+    ------
+    ProblemError
+        If a file cannot be read or is not TOML, or ``extends`` names no usable file
+        or forms a cycle.
     """
     path = Path(path)
-    data = _read_toml(path, (path.resolve(),))
-    return parse_problem(data, str(path))
+    return _read_toml(path, (path.resolve(),))
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file (``extends`` resolved as :func:`read_problem_data` does).
+
+    Raises
+    ------
+    ProblemError
+        One ``(dotted key, reason)`` per error found.
+    """
+    return parse_problem(read_problem_data(path), str(path))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import tomli_w
 
-from dualservo.problem import _read_toml
+from dualservo.problem import read_problem_data
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE_DIR = ROOT / "tests" / "reference"
@@ -30,7 +30,7 @@ def problem_paths() -> list[Path]:
 
 def reduced_problem(path: Path, out_dir: Path) -> Path:
     """The problem with ``extends`` resolved and the reduced settings, written to ``out_dir``."""
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     if "validation" in data:
         data["validation"]["revolutions"] = REVOLUTIONS
     if data.get("kind") != "seed_reproduction":
