@@ -15,6 +15,8 @@ import control
 import numpy as np
 import scipy.linalg as sla
 
+from design.lti import pure_delay
+
 __all__ = [
     "resonance_inverse",
     "Mode",
@@ -189,7 +191,7 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
         sys = control.ss(Phi, Gam, C, D, dt) if n else control.ss([], [], [], D, dt)
         if d == 0:
             return sys
-        return control.series(_shift(d, dt), sys)
+        return control.series(pure_delay(d, dt), sys)
     Phi_a, Gam0 = _zoh_integrals(A, B, dt - theta)
     _, Gam_t = _zoh_integrals(A, B, theta)
     Gam1 = Phi_a @ Gam_t
@@ -204,16 +206,7 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     sys = control.ss(Aa, Ba, Ca, Da, dt)
     if d == 0:
         return sys
-    return control.series(_shift(d, dt), sys)
-
-
-def _shift(d: int, dt: float) -> control.StateSpace:
-    A = np.eye(d, k=-1)
-    B = np.zeros((d, 1))
-    B[0, 0] = 1.0
-    C = np.zeros((1, d))
-    C[0, -1] = 1.0
-    return control.ss(A, B, C, [[0.0]], dt)
+    return control.series(pure_delay(d, dt), sys)
 
 
 def resonance_inverse(plant: ModalPlant, nominal_gain: float, dt: float) -> control.StateSpace:
