@@ -175,7 +175,27 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     ``x+ = Phi x + Gamma_0 u(k-d) + Gamma_1 u(k-d-1)`` with
     ``Gamma_0 = int_0^{dt-theta} e^{As} ds B`` and
     ``Gamma_1 = e^{A(dt-theta)} int_0^{theta} e^{As} ds B``; the past inputs become
-    states (a fractional-delay ZOH, Franklin-Powell-Workman ch. 4).
+    states (a fractional-delay ZOH, Franklin-Powell-Workman ch. 4). A ``theta``
+    within 1e-8 s of 0 or of ``dt`` is taken as a whole number of samples, so that a
+    delay of ``n dt`` is ``n`` shift states whatever the rounding of ``n dt``.
+
+    Parameters
+    ----------
+    plant : ModalPlant
+        The continuous plant, its input delay ``plant.input_delay_s`` [s] included.
+    dt : float
+        Sample time [s].
+
+    Returns
+    -------
+    control.StateSpace
+        SISO, sample time ``dt``: the ZOH states, one state for a fractional delay,
+        then ``d`` shift-register states in front (:func:`design.lti.pure_delay`).
+
+    Raises
+    ------
+    ValueError
+        If ``dt`` is not positive.
     """
     if not dt > 0:
         raise ValueError(f"sample time must be > 0 s, got {dt}")
@@ -184,8 +204,11 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     whole, frac = divmod(plant.input_delay_s, dt)
     d = int(round(whole))
     theta = float(frac)
+    # a whole number of samples n T comes back from divmod a rounding error either side
     if np.isclose(theta, dt):
         d, theta = d + 1, 0.0
+    elif np.isclose(theta, 0.0):
+        theta = 0.0
     Phi, Gam = _zoh_integrals(A, B, dt)
     if theta == 0.0:
         sys = control.ss(Phi, Gam, C, D, dt) if n else control.ss([], [], [], D, dt)

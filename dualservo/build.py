@@ -111,12 +111,12 @@ def _build(problem: Problem) -> Built:
         pv.kv_m_per_s2_per_A * pv.ky_track_per_m,
         _modes(pv.modes),
         pv.mode_numerator,
-        pv.input_delay_s,
+        pv.input_delay(dt),
     )
     pzt_plant = None
     if problem.plant.pzt is not None:
         pp = problem.plant.pzt
-        pzt_plant = ModalPlant("static", pp.kp_track_per_V, _modes(pp.modes), pp.mode_numerator, pp.input_delay_s)
+        pzt_plant = ModalPlant("static", pp.kp_track_per_V, _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt))
 
     dv = problem.design.vcm
     vcm_nominal = nominal_vcm(pv.kv_m_per_s2_per_A, pv.ky_track_per_m, dt, b_convention=dv.nominal_b)

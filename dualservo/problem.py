@@ -26,6 +26,18 @@ __all__ = [
 ]
 
 
+# Sizes of the derived quantities a run builds, beyond which a value is not a design
+# but a typing slip (1e308 where 1e-5 was meant): refused as bad input, since they
+# would otherwise overflow, or exhaust memory, far inside a run.
+MAX_INPUT_DELAY_SAMPLES = 100
+"""Longest input delay [samples of T]: each sample of delay is one more plant state."""
+MAX_SECTORS = 2000
+"""Most servo sectors a revolution, and the longest RDOB period [samples]: the period
+``z^-N`` is ``N`` states of every closed loop."""
+MAX_SIMULATED_SAMPLES = 10_000_000
+"""Longest time simulation [samples]: each disturbance source is one float64 array of it."""
+
+
 class ProblemError(ValueError):
     """Bad input in a problem file; ``errors`` holds ``(dotted key, reason)`` pairs."""
 
@@ -72,7 +84,7 @@ class TimingSpec(_Strict):
     """Spindle speed, servo sectors and the PES sample time."""
 
     rpm: PositiveFloat = Field(7200.0, description="spindle speed [rev/min]")
-    sectors: Annotated[int, Field(ge=1)] = Field(220, description="servo sectors per revolution [-]")
+    sectors: Annotated[int, Field(ge=1, le=MAX_SECTORS)] = Field(220, description="servo sectors per revolution [-]")
     sample_time_s: PositiveFloat | None = Field(
         None, description="PES sample time [s]; default 60/(rpm*sectors)"
     )
@@ -83,19 +95,46 @@ class TimingSpec(_Strict):
 
     @model_validator(mode="after")
     def _finite_rate(self) -> TimingSpec:
-        try:
-            rate = 1.0 / self.dt
-        except (OverflowError, ZeroDivisionError):
-            rate = math.inf
-        if not math.isfinite(rate):
-            raise ValueError(
-                f"the sample rate 1/T is not finite (rpm = {self.rpm}, sectors = {self.sectors}, "
-                f"sample_time_s = {self.sample_time_s}); give a realistic sample time"
-            )
+        # The sector period 60/(rpm sectors) is used beside T (the seed checks compare
+        # them), so it must have a finite rate too when sample_time_s is given.
+        for name, t in (("T", self.dt), ("60/(rpm*sectors)", 60.0 / (self.rpm * self.sectors))):
+            try:
+                rate = 1.0 / t
+            except (OverflowError, ZeroDivisionError):
+                rate = math.inf
+            if not math.isfinite(rate):
+                raise ValueError(
+                    f"the sample rate 1/{name} is not finite (rpm = {self.rpm}, sectors = {self.sectors}, "
+                    f"sample_time_s = {self.sample_time_s}); give a realistic spindle speed and sample time"
+                )
         return self
 
 
-class VcmPlantSpec(_Strict):
+class _DelayedInput(_Strict):
+    """An actuator's input delay, in seconds or in samples of the PES sample time."""
+
+    input_delay_s: NonNegFloat | None = Field(
+        None, description=f"input delay (computation and hold) [s], at most {MAX_INPUT_DELAY_SAMPLES} samples of T; "
+        "or give input_delay_samples (neither: no delay)"
+    )
+    input_delay_samples: Annotated[int, Field(ge=0, le=MAX_INPUT_DELAY_SAMPLES)] | None = Field(
+        None, description="input delay in whole samples of the PES sample time T [samples]; or give input_delay_s"
+    )
+
+    @model_validator(mode="after")
+    def _one_delay(self) -> _DelayedInput:
+        if self.input_delay_s is not None and self.input_delay_samples is not None:
+            raise ValueError("give the input delay once: input_delay_s or input_delay_samples, not both")
+        return self
+
+    def input_delay(self, dt: float) -> float:
+        """The input delay [s] at the PES sample time ``dt`` [s]."""
+        if self.input_delay_samples is not None:
+            return self.input_delay_samples * dt
+        return self.input_delay_s or 0.0
+
+
+class VcmPlantSpec(_DelayedInput):
     """Full-order VCM model, eq. (1): ``K_V/s^2 + sum of modes``, ``K_V = k_v k_y``."""
 
     kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v [m/(s^2 A)]")
@@ -103,18 +142,16 @@ class VcmPlantSpec(_Strict):
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
     )
-    input_delay_s: NonNegFloat = Field(0.0, description="input delay (computation and hold) [s]")
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
 
 
-class PztPlantSpec(_Strict):
+class PztPlantSpec(_DelayedInput):
     """Full-order PZT model, eq. (2): ``K_p + sum of modes``."""
 
     kp_track_per_V: PositiveFloat = Field(description="static gain K_p [track/V]")
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
     )
-    input_delay_s: NonNegFloat = Field(0.0, description="input delay [s]; eq. (5) implies one sample")
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
 
 
@@ -192,7 +229,7 @@ class RdobSpec(_Strict):
     """Enhanced RDOB, eq. (36)-(38)."""
 
     alpha: Annotated[float, Field(ge=0, lt=1)] = Field(description="tuning parameter alpha in [0, 1) [-]")
-    period_samples: Annotated[int, Field(ge=1)] | None = Field(
+    period_samples: Annotated[int, Field(ge=1, le=MAX_SECTORS)] | None = Field(
         None, description="disturbance period N [samples]; default the servo sectors"
     )
     n0: Annotated[int, Field(ge=0)] = Field(description="order of the zero-phase low-pass q0, eq. (37) [-]")
@@ -399,8 +436,15 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
             errors.append(
                 (f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]")
             )
+    for name, spec in (("plant.vcm", p.plant.vcm), ("plant.pzt", p.plant.pzt)):
+        if spec is not None and spec.input_delay_s is not None and spec.input_delay_s / dt > MAX_INPUT_DELAY_SAMPLES:
+            errors.append((f"{name}.input_delay_s", f"{spec.input_delay_s} s is {spec.input_delay_s / dt:.4g} samples "
+                           f"of T = {dt:.6g} s; at most {MAX_INPUT_DELAY_SAMPLES} samples"))
     if p.validation is not None:
         n = p.validation.revolutions * p.timing.sectors
+        if n > MAX_SIMULATED_SAMPLES:
+            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions of {p.timing.sectors} "
+                           f"sectors are {n} samples; at most {MAX_SIMULATED_SAMPLES} are simulated"))
         kept = (n - int(np.ceil(10e-3 / dt - 1e-9))) // p.timing.sectors
         if kept < 2:
             errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} "
@@ -465,10 +509,20 @@ def parse_problem(data: dict, path: str = "<problem>") -> Problem:
     return problem
 
 
+# Keys that give one quantity in alternative forms: a file giving one replaces the
+# base's value in any form.
+_ALTERNATIVES = (frozenset({"input_delay_s", "input_delay_samples"}),)
+
+
 def _merge(base: dict, over: dict) -> dict:
     """Tables merge key by key; ``[[assumptions]]`` merge by their ``key`` (an entry
-    for the same key replaces, a new one is appended); any other value replaces."""
+    for the same key replaces, a new one is appended); any other value replaces, a key
+    of :data:`_ALTERNATIVES` replacing its alternatives too."""
     out = dict(base)
+    for group in _ALTERNATIVES:
+        if group & over.keys():
+            for k in group - over.keys():
+                out.pop(k, None)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = _merge(out[k], v)

@@ -87,3 +87,15 @@ def test_benchmark_v2_set_has_54_cases_and_the_table_entries():
     assert m18[1].gain == pytest.approx(-0.3)
     assert m18[0].gain == pytest.approx(-1.2)
     assert cases[18].vcm.loop_gain == pytest.approx(1.1) and cases[36].vcm.loop_gain == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("n", [1, 3, 9, 13])
+def test_whole_sample_delay_is_a_shift_register(n):
+    """n T is n shift states exactly, whatever the rounding of n T / T (3 T leaves 7e-21 s)."""
+    plant = ModalPlant("static", 2.0, (Mode(4100.0, 0.03, 1.0),), input_delay_s=n * DT)
+    d = discretize(plant, DT)
+    assert d.nstates == 2 + n
+    f = np.array([100.0, 4100.0, 12000.0])
+    z = np.exp(2j * np.pi * f * DT)
+    undelayed = discretize(ModalPlant("static", 2.0, (Mode(4100.0, 0.03, 1.0),)), DT)
+    np.testing.assert_allclose(freqresp(d, f), freqresp(undelayed, f) * z**-n, rtol=1e-12)

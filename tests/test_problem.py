@@ -100,3 +100,50 @@ def test_candidate_names_and_baseline():
     data["candidates"] = data["candidates"] * 2
     errs = _errors(data)
     assert "unique" in errs[0][1]
+
+
+def test_input_delay_in_samples_is_that_many_samples_of_t():
+    built = build(parse_problem(SEED, "p.toml"), "p.toml")
+    assert SEED["plant"]["pzt"]["input_delay_samples"] == 1
+    assert built.pzt_plant.input_delay_s == built.dt
+    seconds = copy.deepcopy(SEED)
+    del seconds["plant"]["pzt"]["input_delay_samples"]
+    seconds["plant"]["pzt"]["input_delay_s"] = 3 * built.dt
+    samples = _with("plant.pzt.input_delay_samples", 3)
+    for data in (seconds, samples):
+        assert build(parse_problem(data, "p.toml"), "p.toml").pzt_plant.input_delay_s == pytest.approx(3 * built.dt)
+
+
+def test_input_delay_given_twice_is_one_error():
+    errs = _errors(_with("plant.pzt.input_delay_s", 3.7879e-5))
+    assert len(errs) == 1 and errs[0][0] == "plant.pzt" and "not both" in errs[0][1], errs
+
+
+def test_extending_file_gives_the_delay_in_the_other_form(tmp_path):
+    # the base gives input_delay_samples; the extending file's input_delay_s replaces it
+    p = tmp_path / "x.toml"
+    p.write_text(f'extends = "{ROOT / "problems" / "seed_reproduction.toml"}"\n[plant.pzt]\ninput_delay_s = 2e-5\n')
+    assert load_problem(p).plant.pzt.input_delay_s == 2e-5
+    assert load_problem(p).plant.pzt.input_delay_samples is None
+
+
+@pytest.mark.parametrize(
+    "key,value,where",
+    [
+        ("plant.vcm.input_delay_s", 1e308, "plant.vcm.input_delay_s"),  # overflowed the delay's sample count
+        ("plant.vcm.input_delay_s", 101 * 3.7879e-5, "plant.vcm.input_delay_s"),
+        ("plant.pzt.input_delay_samples", 101, "plant.pzt.input_delay_samples"),
+        ("timing.rpm", 1e308, "timing"),  # 60/(rpm sectors) = 0: the seed checks divided by it
+        ("timing.sectors", 10**9, "timing.sectors"),
+        ("design.vcm_rdob.period_samples", 10**9, "design.vcm_rdob.period_samples"),
+    ],
+)
+def test_derived_quantities_out_of_range(key, value, where):
+    errs = _errors(_with(key, value))
+    assert any(k.startswith(where) for k, _ in errs), errs
+
+
+def test_simulation_too_long_is_bad_input():
+    data = copy.deepcopy(SEED) | {"kind": "validation", "validation": {"revolutions": 10**6}}
+    errs = _errors(data)
+    assert errs == [("validation.revolutions", errs[0][1])] and "samples" in errs[0][1], errs
