@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from design.errors import LtrConditionError
-from design.filters import integrator
+from design.filters import integrator, lag_compensator
 from design.lqg_ltr import (
     cheap_control_gain,
     check_ltr_conditions,
@@ -16,7 +16,7 @@ from design.lqg_ltr import (
     lqg_ltr,
 )
 from design.lti import freqresp, series
-from design.plants import nominal_vcm
+from design.plants import nominal_pzt, nominal_vcm
 
 from .conftest import DT, KV, KY
 
@@ -165,6 +165,27 @@ def test_dpm_structure_eq12():
     k = KV * KY
     expected = k * DT**2 * z / (z - 1) ** 2 * DT * z / (z - 1)
     np.testing.assert_allclose(freqresp(dpm, f), expected, rtol=1e-9)
-    loop = series(lqg_controller(dpm, *kalman_filter_gain(np.asarray(dpm.A), np.asarray(dpm.C), np.asarray(dpm.B), 1e8)[1:],
-                                 cheap_control_gain(np.asarray(dpm.A), np.asarray(dpm.B), np.asarray(dpm.C), 1e-13)[1]), dpm)
+    A, B, C = (np.asarray(m) for m in (dpm.A, dpm.B, dpm.C))
+    _, F = kalman_filter_gain(A, C, B, 1e8)
+    _, K = cheap_control_gain(A, B, C, 1e-13)
+    loop = series(lqg_controller(dpm, F, K), dpm)
     assert loop.nstates == 6
+
+
+def test_pzt_recipe_recovers_the_target_loop_at_its_own_r():
+    """The PZT loop's R = 2e-4 (section 3.3) is already in Theorem 1's cheap-control
+    regime: the recovery error is 4.5e-7 and halves with R (first order in R)."""
+    # problems/seed_reproduction.toml: K_m = 22, the lag 3088.63125 / 2919.42996 Hz (ZOH), mu = 5e-5
+    lag = lag_compensator(3088.63125, 2919.42996, DT, method="zoh")
+    dpm = design_plant_model(nominal_pzt(22.0, DT), lag)
+    d = lqg_ltr(dpm, mu=5e-5, R=2e-4)
+    assert d.conditions.satisfied
+    assert d.recovery_error < 1e-6, f"recovery error {d.recovery_error:.3g} at R = 2e-4"
+    # independently of lqg_ltr's own grid: |G_p G_LQG - G_TFL| / |G_TFL| on a denser one
+    f = np.logspace(0, np.log10(0.999 / (2 * DT)), 2000)
+    loop = freqresp(d.loop(), f)
+    target = freqresp(d.target_loop, f)
+    err = np.max(np.abs(loop - target) / np.abs(target))
+    assert err < 1e-6, f"recovery error {err:.3g} on the dense grid"
+    half = lqg_ltr(dpm, mu=5e-5, R=1e-4).recovery_error
+    assert d.recovery_error / half == pytest.approx(2.0, rel=0.01), (d.recovery_error, half)
