@@ -8,6 +8,7 @@ import numpy as np
 
 from design.dualstage import LoopController
 from design.filters import notch
+from design.lti import series
 from design.plants import discretize
 from design.rdob import DisturbanceObserver
 from dualservo.build import Built
@@ -103,19 +104,42 @@ def filters_document(built: Built, extra: dict[str, dict] | None = None) -> dict
 
 
 def closed_loop_arrays(built: Built) -> dict[str, np.ndarray]:
-    """closed_loops.npz: each candidate's closed loop and open loops on the nominal plant."""
+    """closed_loops.npz: each candidate's closed loop and open loops on the nominal plant.
+
+    Parameters
+    ----------
+    built : Built
+        The built problem; its nominal full-order plants are discretised at ``built.dt``.
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``dt`` [s], the sample time; for each candidate ``c`` its closed loop
+        ``c:A|B|C|D`` (inputs and outputs as CONTRACT's closed_loops.npz lists them);
+        its open loops ``c:Lvcm:A|B|C|D`` (``C_v P_v``) and, dual stage,
+        ``c:Lpzt:A|B|C|D`` (``C_m P_m``), RDOBs included in the controllers; and, for a
+        loop that has an RDOB, the same loop without it, ``c:Lvcm_bare:A|B|C|D`` and
+        ``c:Lpzt_bare:A|B|C|D``, on which Table 2 is measured (section 3.3 precedes
+        the RDOBs). A loop without an RDOB has no ``_bare`` arrays: ``c:Lvcm`` or
+        ``c:Lpzt`` is then the bare loop itself. Every open loop is SISO, input ``e``
+        (``e_v`` for the VCM), output the actuator's displacement [track].
+    """
     out: dict[str, np.ndarray] = {"dt": np.array(built.dt)}
     pv = discretize(built.vcm_plant, built.dt)
     pm = discretize(built.pzt_plant, built.dt) if built.pzt_plant is not None else None
     for name, d in built.candidates.items():
-        cl = d.closed_loop(pv, pm if d.dual_stage else None)
-        for k, m in zip("ABCD", (cl.A, cl.B, cl.C, cl.D)):
-            out[f"{name}:{k}"] = np.asarray(m, float)
-        lv, lm = d.loops(pv, pm if d.dual_stage else None)
-        for tag, sys in (("Lvcm", lv), ("Lpzt", lm)):
-            if sys is None:
-                continue
+        pm_c = pm if d.dual_stage else None
+        systems = {name: d.closed_loop(pv, pm_c)}
+        lv, lm = d.loops(pv, pm_c)
+        systems[f"{name}:Lvcm"] = lv
+        if lm is not None:
+            systems[f"{name}:Lpzt"] = lm
+        if d.vcm_dob is not None:
+            systems[f"{name}:Lvcm_bare"] = series(d.bare_controller("vcm"), pv)
+        if d.pzt_dob is not None and pm_c is not None:
+            systems[f"{name}:Lpzt_bare"] = series(d.bare_controller("pzt"), pm_c)
+        for prefix, sys in systems.items():
             for k, m in zip("ABCD", (sys.A, sys.B, sys.C, sys.D)):
-                out[f"{name}:{tag}:{k}"] = np.asarray(m, float)
+                out[f"{prefix}:{k}"] = np.asarray(m, float)
     return out
 
