@@ -1,4 +1,10 @@
-"""Plotly figure factories. Pure: data in, ``plotly.graph_objects.Figure`` out."""
+"""Plotly figure factories. Pure: data in, ``plotly.graph_objects.Figure`` out.
+
+Every line trace carries only the points its drawing needs (:func:`screen_points`):
+the frequency grids of the seed figures have thousands of points, most of them on
+smooth stretches a line through far fewer draws to the same pixels, and the dense
+ones around the RRO harmonics, whose trenches must stay.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +14,76 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-__all__ = ["bode", "magnitude", "lines", "histogram", "bars"]
+__all__ = ["bode", "magnitude", "lines", "histogram", "bars", "screen_points"]
 
-_LAYOUT = dict(template="plotly_white", height=420, margin=dict(l=70, r=20, t=50, b=60), legend=dict(orientation="h", y=-0.2))
+_LAYOUT = dict(
+    template="plotly_white", height=420, margin=dict(l=70, r=20, t=50, b=60), legend=dict(orientation="h", y=-0.2)
+)
+# How far a simplified line may pass from the full one, as a fraction of the trace's
+# y extent: 1/2000 is under 0.2 px on the reports' plot areas (about 220-310 px tall),
+# and still under 2 px when zoomed tenfold.
+Y_TOLERANCE = 5e-4
+
+
+def screen_points(
+    x: np.ndarray, y: np.ndarray, *, log_x: bool = False, log_y: bool = False, tolerance: float = Y_TOLERANCE
+) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a line trace needed to draw it to within ``tolerance``.
+
+    Ramer-Douglas-Peucker simplification in the plot's own coordinates (``log10`` on a
+    log axis, where plotly draws straight segments) with the vertical distance: a
+    point is kept when the segment between the points kept either side of it would pass
+    more than ``tolerance`` times the y extent of the trace away from it. Peaks and
+    trenches, however narrow, keep their extreme points; smooth stretches keep a few.
+    The kept points are returned as float32 (7 significant digits, beyond any screen).
+
+    Parameters
+    ----------
+    x : (n,) ndarray
+        Abscissae, ascending (frequency [Hz], time [s], ...).
+    y : (n,) ndarray
+        Ordinates, in the unit plotted (dB, deg, %TP, ...).
+    log_x, log_y : bool
+        Whether the x and y axes are logarithmic.
+    tolerance : float
+        Largest vertical distance of the simplified line from every point, as a fraction
+        of the trace's y extent on its axis [-].
+
+    Returns
+    -------
+    x, y : (m,) ndarray of float32
+        The kept points, ``m <= n``, the first and last always among them. A trace that
+        is not ascending in ``x`` or not finite everywhere is returned whole.
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.size < 3 or x.shape != y.shape or (log_x and not np.all(x > 0)) or (log_y and not np.all(y > 0)):
+        return x.astype(np.float32), y.astype(np.float32)
+    u = np.log10(x) if log_x else x
+    v = np.log10(y) if log_y else y
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(v)) and np.all(np.diff(u) >= 0)):
+        return x.astype(np.float32), y.astype(np.float32)
+    keep = np.zeros(x.size, bool)
+    keep[[0, -1]] = True
+    tol = tolerance * float(np.ptp(v))
+    stack = [(0, x.size - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        du = u[j] - u[i]
+        t = (u[i + 1 : j] - u[i]) / du if du > 0 else np.zeros(j - i - 1)
+        dev = np.abs(v[i + 1 : j] - (v[i] + t * (v[j] - v[i])))
+        k = int(np.argmax(dev))
+        if dev[k] > tol:
+            m = i + 1 + k
+            keep[m] = True
+            stack += [(i, m), (m, j)]
+    return x[keep].astype(np.float32), y[keep].astype(np.float32)
+
+
+def _line(x: np.ndarray, y: np.ndarray, *, log_x: bool, log_y: bool = False, **trace) -> go.Scatter:
+    xs, ys = screen_points(x, y, log_x=log_x, log_y=log_y)
+    return go.Scatter(x=xs, y=ys, mode="lines", **trace)
 
 
 def _db(h: np.ndarray) -> np.ndarray:
@@ -21,9 +94,9 @@ def bode(f_hz: np.ndarray, curves: Mapping[str, np.ndarray], title: str, *, log_
     """Magnitude [dB] and phase [deg] against frequency [Hz]."""
     fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.06)
     for name, h in curves.items():
-        fig.add_trace(go.Scatter(x=f_hz, y=_db(h), name=name, legendgroup=name, mode="lines"), row=1, col=1)
+        fig.add_trace(_line(f_hz, _db(h), log_x=log_x, name=name, legendgroup=name), row=1, col=1)
         fig.add_trace(
-            go.Scatter(x=f_hz, y=np.degrees(np.angle(h)), name=name, legendgroup=name, showlegend=False, mode="lines"),
+            _line(f_hz, np.degrees(np.angle(h)), log_x=log_x, name=name, legendgroup=name, showlegend=False),
             row=2, col=1,
         )
     fig.update_yaxes(title_text="magnitude [dB]", row=1, col=1)
@@ -47,9 +120,9 @@ def magnitude(
     """Magnitudes [dB] against frequency [Hz]; ``envelopes`` are (f, dB) limit curves."""
     fig = go.Figure()
     for name, h in curves.items():
-        fig.add_trace(go.Scatter(x=f_hz, y=_db(h), name=name, mode="lines"))
+        fig.add_trace(_line(f_hz, _db(h), log_x=log_x, name=name))
     for name, (fe, ye) in (envelopes or {}).items():
-        fig.add_trace(go.Scatter(x=fe, y=ye, name=name, mode="lines", line=dict(dash="dash")))
+        fig.add_trace(_line(fe, ye, log_x=log_x, name=name, line=dict(dash="dash")))
     fig.update_xaxes(title_text="frequency [Hz]", type="log" if log_x else "linear")
     if x_range is not None:
         fig.update_xaxes(range=list(np.log10(x_range)) if log_x else list(x_range))
@@ -65,7 +138,7 @@ def lines(
     """Plain line plot of real data."""
     fig = go.Figure()
     for name, y in curves.items():
-        fig.add_trace(go.Scatter(x=x, y=y, name=name, mode="lines"))
+        fig.add_trace(_line(x, y, log_x=log_x, log_y=log_y, name=name))
     fig.update_xaxes(title_text=x_title, type="log" if log_x else "linear")
     fig.update_yaxes(title_text=y_title, type="log" if log_y else "linear")
     fig.update_layout(title=title, **_LAYOUT)
