@@ -97,7 +97,8 @@ class NotchSpec:
 def notch(spec: NotchSpec, dt: float) -> control.StateSpace:
     """Tustin discretisation prewarped at the zero frequency, unit static gain.
 
-    A centre at or above Nyquist would alias; it is refused.
+    A centre at or above Nyquist would alias; it is refused, as are dampings so large
+    that the coefficients overflow (``ValueError``).
     """
     nyq = 0.5 / dt
     if spec.freq_hz >= nyq or spec.pole_hz >= nyq:
@@ -112,6 +113,11 @@ def notch(spec: NotchSpec, dt: float) -> control.StateSpace:
         )
 
     num, den = quad(spec.zeta_zero, wz), quad(spec.zeta_pole, wp) * (wz * wz) / (wp * wp)
+    if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den)) and den[0] != 0):
+        raise ValueError(
+            f"notch at {spec.freq_hz} / {spec.pole_hz} Hz with damping {spec.zeta_zero} / {spec.zeta_pole}: its "
+            "Tustin coefficients overflow; give dampings of order 1 or below"
+        )
     return control.tf2ss(control.tf(num / den[0], den / den[0], dt))
 
 

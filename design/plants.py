@@ -76,6 +76,13 @@ class ModalPlant:
         Pure input delay [s] (computation and hold); discretised exactly.
     loop_gain : float
         Multiplier on the whole plant (the benchmark's loop-gain variation).
+
+    Raises
+    ------
+    ValueError
+        If the input delay is negative or the continuous realisation
+        (:func:`continuous_ss`) is not finite (a frequency, damping or gain so large
+        that ``w^2``, ``2 zeta w`` or a mode numerator overflows).
     """
 
     rigid: Literal["double_integrator", "static"]
@@ -88,6 +95,14 @@ class ModalPlant:
     def __post_init__(self) -> None:
         if self.input_delay_s < 0:
             raise ValueError(f"input delay must be >= 0 s, got {self.input_delay_s}")
+        with np.errstate(over="ignore", invalid="ignore"):  # the overflow is the error raised
+            finite = all(np.all(np.isfinite(m)) for m in continuous_ss(self))
+        if not finite:
+            raise ValueError(
+                f"the continuous model overflows (gain {self.gain:g}, loop gain {self.loop_gain:g}, modes "
+                f"{[(m.freq_hz, m.damping, m.gain) for m in self.modes]}): its state-space entries 2 pi f, "
+                "2 zeta w, the mode numerators and the gain must be finite"
+            )
 
     def mode_numerators(self) -> np.ndarray:
         """``n_i`` of every mode, shape (n_modes,)."""
@@ -195,7 +210,7 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     Raises
     ------
     ValueError
-        If ``dt`` is not positive.
+        If ``dt`` is not positive, or the ZOH model is not finite.
     """
     if not dt > 0:
         raise ValueError(f"sample time must be > 0 s, got {dt}")
@@ -210,6 +225,12 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     elif np.isclose(theta, 0.0):
         theta = 0.0
     Phi, Gam = _zoh_integrals(A, B, dt)
+    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam))):
+        raise ValueError(
+            f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows for modes up to "
+            f"{max((m.freq_hz for m in plant.modes), default=0):g} Hz, damping up to "
+            f"{max((m.damping for m in plant.modes), default=0):g}, gain {plant.gain * plant.loop_gain:g}"
+        )
     if theta == 0.0:
         sys = control.ss(Phi, Gam, C, D, dt) if n else control.ss([], [], [], D, dt)
         if d == 0:

@@ -6,12 +6,14 @@ where schema fields meet design functions.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import control
+import numpy as np
 
 from design.dualstage import DualStageDesign, LoopController
-from design.errors import DesignError
 from design.filters import (
     NotchSpec,
     integrator,
@@ -26,6 +28,7 @@ from design.plants import (
     Mode,
     PlantCase,
     benchmark_v2_cases,
+    discretize,
     nominal_pzt,
     nominal_vcm,
     resonance_inverse,
@@ -38,12 +41,20 @@ __all__ = ["Built", "build"]
 
 @dataclass(frozen=True)
 class Built:
-    """Everything a problem defines, built once."""
+    """Everything a problem defines, built once.
+
+    ``vcm_plant``, ``pzt_plant`` are the full-order models the candidates are judged on
+    and ``vcm_zoh``, ``pzt_zoh`` their exact ZOH discretisations at ``dt``
+    (:func:`design.plants.discretize`); ``vcm_nominal``, ``pzt_nominal`` the design
+    models of eq. (3)-(5).
+    """
 
     problem: Problem
     dt: float
     vcm_plant: ModalPlant
     pzt_plant: ModalPlant | None
+    vcm_zoh: control.StateSpace
+    pzt_zoh: control.StateSpace | None
     vcm_nominal: control.StateSpace
     pzt_nominal: control.StateSpace | None
     vcm_controller: LoopController
@@ -66,36 +77,72 @@ def _notches(specs) -> tuple[NotchSpec, ...]:
     return tuple(NotchSpec(n.freq_hz, n.zeta_zero, n.zeta_pole, n.pole_freq_hz) for n in specs)
 
 
-def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float, key: str) -> DisturbanceObserver:
-    N = spec.period_samples or sectors
+@contextmanager
+def _section(key: str) -> Iterator[None]:
+    """Turn a design step's failure into bad input keyed to the problem section it built.
+
+    The design layer raises :class:`~design.errors.DesignError` (a ``ValueError``) for
+    data it cannot design with, and numpy and scipy raise ``ValueError`` (``LinAlgError``
+    among them) or ``ArithmeticError`` on values that overflow a derived quantity; each
+    becomes one ``(key, reason)`` of a :class:`ProblemError`.
+    """
     try:
-        q0 = zero_phase_lowpass(spec.n0)
-        q = q0
-        m = relative_degree(nominal)
-        if spec.band_hz is not None:
-            bp = zero_phase_bandpass(
-                spec.band_order,
-                spec.band_hz[0],
-                spec.band_hz[1],
-                dt,
-                max_advance=N - m - spec.n0,
-                tol=spec.band_tail_tolerance,
-            )
-            q = zero_phase_product(q0, bp)
-        return DisturbanceObserver.for_nominal(nominal, rdob_q_filter(spec.alpha, N, m, q=q))
-    except (DesignError, ValueError) as exc:
-        raise ProblemError("", [(key, str(exc))]) from None
+        yield
+    except ProblemError:
+        raise
+    except (ValueError, ArithmeticError) as exc:
+        raise ProblemError("", [(key, str(exc) or type(exc).__name__)]) from None
+
+
+def _finite_controller(c: LoopController, name: str) -> None:
+    """Form the controller's state space once, refusing one that overflowed (a notch
+    damping or a gain so large its coefficients are inf or NaN)."""
+    sys = c.ss()
+    if not all(np.all(np.isfinite(np.asarray(m, float))) for m in (sys.A, sys.B, sys.C, sys.D)):
+        raise ValueError(f"the {name} controller (LQG/LTR, desired dynamics, notches, gain) is not finite")
+
+
+def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float) -> DisturbanceObserver:
+    N = spec.period_samples or sectors
+    q0 = zero_phase_lowpass(spec.n0)
+    q = q0
+    m = relative_degree(nominal)
+    if spec.band_hz is not None:
+        bp = zero_phase_bandpass(
+            spec.band_order,
+            spec.band_hz[0],
+            spec.band_hz[1],
+            dt,
+            max_advance=N - m - spec.n0,
+            tol=spec.band_tail_tolerance,
+        )
+        q = zero_phase_product(q0, bp)
+    return DisturbanceObserver.for_nominal(nominal, rdob_q_filter(spec.alpha, N, m, q=q))
 
 
 def build(problem: Problem, path: str = "<problem>") -> Built:
     """Build plants, baseline controllers, RDOBs, candidates and the plant set.
 
+    Parameters
+    ----------
+    problem : Problem
+        A validated problem.
+    path : str
+        The problem file, for the error lines.
+
+    Returns
+    -------
+    Built
+        Every object the problem defines; the nominal full-order plants also
+        discretised at the PES sample time, and every controller's state space formed
+        once, so that a problem a run would fail on fails here.
+
     Raises
     ------
     ProblemError
         For data on which a design step fails (the LTR conditions, an unstable
-        nominal inverse, a Q filter that cannot borrow enough delay), keyed to the
-        problem section that caused it.
+        nominal inverse, a Q filter that cannot borrow enough delay, a value that
+        overflows a plant or filter), keyed to the problem section that caused it.
     """
     try:
         return _build(problem)
@@ -106,34 +153,37 @@ def build(problem: Problem, path: str = "<problem>") -> Built:
 def _build(problem: Problem) -> Built:
     dt = problem.timing.dt
     pv = problem.plant.vcm
-    vcm_plant = ModalPlant(
-        "double_integrator",
-        pv.kv_m_per_s2_per_A * pv.ky_track_per_m,
-        _modes(pv.modes),
-        pv.mode_numerator,
-        pv.input_delay(dt),
-    )
-    pzt_plant = None
+    with _section("plant.vcm"):
+        vcm_plant = ModalPlant(
+            "double_integrator",
+            pv.kv_m_per_s2_per_A * pv.ky_track_per_m,
+            _modes(pv.modes),
+            pv.mode_numerator,
+            pv.input_delay(dt),
+        )
+        vcm_zoh = discretize(vcm_plant, dt)
+    pzt_plant = pzt_zoh = None
     if problem.plant.pzt is not None:
         pp = problem.plant.pzt
-        pzt_plant = ModalPlant("static", pp.kp_track_per_V, _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt))
+        with _section("plant.pzt"):
+            pzt_plant = ModalPlant("static", pp.kp_track_per_V, _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt))
+            pzt_zoh = discretize(pzt_plant, dt)
 
     dv = problem.design.vcm
-    vcm_nominal = nominal_vcm(pv.kv_m_per_s2_per_A, pv.ky_track_per_m, dt, b_convention=dv.nominal_b)
-    try:
+    with _section("design.vcm"):
+        vcm_nominal = nominal_vcm(pv.kv_m_per_s2_per_A, pv.ky_track_per_m, dt, b_convention=dv.nominal_b)
         desired = integrator(dt)
         ltr = lqg_ltr(
             design_plant_model(vcm_nominal, desired), mu=dv.ltr.mu, R=dv.ltr.control_weight, form=dv.ltr.form
         )
         vcm_controller = LoopController(ltr, desired, dv.gain, _notches(dv.notches))
-    except (DesignError, ValueError) as exc:
-        raise ProblemError("", [("design.vcm", str(exc))]) from None
+        _finite_controller(vcm_controller, "VCM")
 
     pzt_nominal = pzt_controller = None
     if problem.design.pzt is not None:
         dm = problem.design.pzt
-        pzt_nominal = nominal_pzt(dm.km_track_per_V, dt)
-        try:
+        with _section("design.pzt"):
+            pzt_nominal = nominal_pzt(dm.km_track_per_V, dt)
             lag = lag_compensator(dm.lag_zero_hz, dm.lag_pole_hz, dt, method=dm.lag_discretization)
             ltr_m = lqg_ltr(
                 design_plant_model(pzt_nominal, lag), mu=dm.ltr.mu, R=dm.ltr.control_weight, form=dm.ltr.form
@@ -144,34 +194,37 @@ def _build(problem: Problem) -> Built:
                     raise ValueError("invert_resonances needs a [plant.pzt] model")
                 shaping = resonance_inverse(pzt_plant, dm.km_track_per_V, dt)
             pzt_controller = LoopController(ltr_m, lag, dm.gain, _notches(dm.notches), shaping)
-        except (DesignError, ValueError) as exc:
-            raise ProblemError("", [("design.pzt", str(exc))]) from None
+            _finite_controller(pzt_controller, "PZT")
 
     sectors = problem.timing.sectors
     vcm_dob = None
     if problem.design.vcm_rdob is not None:
-        vcm_dob = _rdob(problem.design.vcm_rdob, vcm_nominal, sectors, dt, "design.vcm_rdob")
+        with _section("design.vcm_rdob"):
+            vcm_dob = _rdob(problem.design.vcm_rdob, vcm_nominal, sectors, dt)
     pzt_dob = None
     if problem.design.pzt_rdob is not None:
         if pzt_nominal is None:
             raise ProblemError("", [("design.pzt_rdob", "needs a [design.pzt] section")])
-        pzt_dob = _rdob(problem.design.pzt_rdob, pzt_nominal, sectors, dt, "design.pzt_rdob")
+        with _section("design.pzt_rdob"):
+            pzt_dob = _rdob(problem.design.pzt_rdob, pzt_nominal, sectors, dt)
 
     candidates = {}
     for c in problem.candidates:
         dual = c.stages == "dual"
-        candidates[c.name] = DualStageDesign(
-            dt,
-            vcm_controller,
-            pzt_controller if dual else None,
-            pzt_nominal if dual else None,
-            vcm_dob if c.vcm_rdob else None,
-            pzt_dob if (dual and c.pzt_rdob) else None,
-            name=c.name,
-        )
+        with _section(f"candidates.{c.name}"):
+            candidates[c.name] = DualStageDesign(
+                dt,
+                vcm_controller,
+                pzt_controller if dual else None,
+                pzt_nominal if dual else None,
+                vcm_dob if c.vcm_rdob else None,
+                pzt_dob if (dual and c.pzt_rdob) else None,
+                name=c.name,
+            )
     ps = problem.plant_set
-    cases = tuple(benchmark_v2_cases(vcm_plant, pzt_plant, loop_gains=ps.loop_gains, variations=ps.variations))
+    with _section("plant_set"):
+        cases = tuple(benchmark_v2_cases(vcm_plant, pzt_plant, loop_gains=ps.loop_gains, variations=ps.variations))
     return Built(
-        problem, dt, vcm_plant, pzt_plant, vcm_nominal, pzt_nominal, vcm_controller, pzt_controller,
-        vcm_dob, pzt_dob, candidates, cases,
+        problem, dt, vcm_plant, pzt_plant, vcm_zoh, pzt_zoh, vcm_nominal, pzt_nominal, vcm_controller,
+        pzt_controller, vcm_dob, pzt_dob, candidates, cases,
     )

@@ -9,7 +9,6 @@ import numpy as np
 from design.dualstage import LoopController
 from design.filters import notch
 from design.lti import series
-from design.plants import discretize
 from design.rdob import DisturbanceObserver
 from dualservo.build import Built
 
@@ -109,7 +108,7 @@ def closed_loop_arrays(built: Built) -> dict[str, np.ndarray]:
     Parameters
     ----------
     built : Built
-        The built problem; its nominal full-order plants are discretised at ``built.dt``.
+        The built problem: its candidates on the ZOH models of the nominal full-order plants.
 
     Returns
     -------
@@ -125,8 +124,7 @@ def closed_loop_arrays(built: Built) -> dict[str, np.ndarray]:
         (``e_v`` for the VCM), output the actuator's displacement [track].
     """
     out: dict[str, np.ndarray] = {"dt": np.array(built.dt)}
-    pv = discretize(built.vcm_plant, built.dt)
-    pm = discretize(built.pzt_plant, built.dt) if built.pzt_plant is not None else None
+    pv, pm = built.vcm_zoh, built.pzt_zoh
     for name, d in built.candidates.items():
         pm_c = pm if d.dual_stage else None
         systems = {name: d.closed_loop(pv, pm_c)}

@@ -95,19 +95,23 @@ class TimingSpec(_Strict):
 
     @model_validator(mode="after")
     def _finite_rate(self) -> TimingSpec:
-        # The sector period 60/(rpm sectors) is used beside T (the seed checks compare
-        # them), so it must have a finite rate too when sample_time_s is given.
-        for name, t in (("T", self.dt), ("60/(rpm*sectors)", 60.0 / (self.rpm * self.sectors))):
-            try:
-                rate = 1.0 / t
-            except (OverflowError, ZeroDivisionError):
-                rate = math.inf
-            if not math.isfinite(rate):
+        # The sector rate rpm*sectors/60 is used beside 1/T (the seed checks compare
+        # them), so it must be finite too when sample_time_s is given.
+        for name, rate in (("the sample rate 1/T", _reciprocal(self.dt)), ("the sector rate rpm*sectors/60",
+                                                                           self.rpm * self.sectors / 60.0)):
+            if not (math.isfinite(rate) and rate > 0):
                 raise ValueError(
-                    f"the sample rate 1/{name} is not finite (rpm = {self.rpm}, sectors = {self.sectors}, "
+                    f"{name} is not a finite positive rate (rpm = {self.rpm}, sectors = {self.sectors}, "
                     f"sample_time_s = {self.sample_time_s}); give a realistic spindle speed and sample time"
                 )
         return self
+
+
+def _reciprocal(x: float) -> float:
+    try:
+        return 1.0 / x
+    except (OverflowError, ZeroDivisionError):
+        return math.inf
 
 
 class _DelayedInput(_Strict):
@@ -232,7 +236,9 @@ class RdobSpec(_Strict):
     period_samples: Annotated[int, Field(ge=1, le=MAX_SECTORS)] | None = Field(
         None, description="disturbance period N [samples]; default the servo sectors"
     )
-    n0: Annotated[int, Field(ge=0)] = Field(description="order of the zero-phase low-pass q0, eq. (37) [-]")
+    n0: Annotated[int, Field(ge=0, le=MAX_SECTORS)] = Field(
+        description="order of the zero-phase low-pass q0, eq. (37) [-]; its n0 forward steps come out of the period"
+    )
     band_hz: Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)] | None = Field(
         None, description="zero-phase Butterworth band-pass edges, eq. (38) [Hz]"
     )
@@ -261,8 +267,10 @@ class ValidationSpec(_Strict):
     """Time-domain judgement by the benchmark's protocol (``hdd_benchmark.md``)."""
 
     revolutions: Annotated[int, Field(ge=1)] = Field(1000, description="simulated revolutions [-]")
-    seed: int = Field(1, description="seed of the disturbance realisation (numpy SeedSequence) [-]")
-    extra_seeds: Annotated[list[int], Field(max_length=64)] = Field(
+    seed: Annotated[int, Field(ge=0)] = Field(
+        1, description="seed of the disturbance realisation (numpy SeedSequence) [-]"
+    )
+    extra_seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=64)] = Field(
         default_factory=list,
         description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the "
         "headline metrics stay those of `seed`",

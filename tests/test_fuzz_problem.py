@@ -3,9 +3,12 @@
 Starts from the real ``problems/*.toml`` parsed to dicts, mutates them (keys deleted,
 added and renamed, values replaced by values of other types, NaN, inf, negatives, huge
 numbers, empty strings and nested garbage, arrays truncated), writes them back as TOML
-and checks what ``dualservo check`` does with them: load, then build. Also corrupts the
-files' bytes. And checks the CLI's error lines on a few bad files, in a subprocess so
-that a traceback would show.
+and checks what ``dualservo check`` does with them (:func:`dualservo.cli.check_problem`:
+load, build, draw the disturbances). Mutates every number of every problem, its
+``extends`` resolved, into values that pass the schema's types but may break a derived
+quantity (0, -1, 1e308, 1e-308, huge and negative integers, NaN-like strings, random
+floats). Also corrupts the files' bytes. And checks the CLI's error lines on a few bad
+files, in a subprocess so that a traceback would show.
 """
 
 import datetime
@@ -23,7 +26,8 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from dualservo.build import build
-from dualservo.problem import Problem, ProblemError, load_problem
+from dualservo.cli import check_problem
+from dualservo.problem import Problem, ProblemError, load_problem, read_problem_data
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM_FILES = sorted((ROOT / "problems").glob("*.toml"))
@@ -44,6 +48,7 @@ def _source(path: Path) -> dict:
 
 
 SOURCES = {p.name: _source(p) for p in PROBLEM_FILES}
+RESOLVED = {p.name: read_problem_data(p) for p in PROBLEM_FILES}
 
 
 def check_file(path: Path) -> Problem | None:
@@ -53,7 +58,7 @@ def check_file(path: Path) -> Problem | None:
     would print a traceback from the command line.
     """
     try:
-        return build(load_problem(path), str(path)).problem
+        return check_problem(path).problem
     except ProblemError as exc:
         assert exc.errors, "ProblemError with no (key, reason) pairs"
         lines = exc.lines()
@@ -170,6 +175,96 @@ def test_mutated_problem_is_a_problem_or_a_problem_error(workdir, doc):
     p = workdir / "mutated.toml"
     p.write_text(tomli_w.dumps(doc), encoding="utf-8")
     check_file(p)
+
+
+# --- numbers that pass the schema's types but may break a derived quantity --------------
+
+_bad_numbers = st.one_of(
+    st.sampled_from([0, -1, 0.0, -1.0, 1e308, -1e308, 1e-308, 5e-324, 2**63 - 1, -(2**63), 10**30, 10**12]),
+    st.sampled_from(["nan", "inf", "-inf", "NaN", "1e308", "0x10", ""]),  # NaN-like strings
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.floats(min_value=-1e4, max_value=1e4, allow_nan=False),
+)
+
+
+def _numeric_paths(doc) -> list[tuple]:
+    return [
+        p for p in _paths(doc) if isinstance(_at(doc, p), int | float) and not isinstance(_at(doc, p), bool)
+    ]
+
+
+NUMERIC_PATHS = {name: _numeric_paths(doc) for name, doc in RESOLVED.items()}
+
+
+@st.composite
+def numeric_mutant(draw) -> dict:
+    """A bundled problem, ``extends`` resolved, with one to three of its numbers replaced."""
+    name = draw(st.sampled_from(sorted(RESOLVED)))
+    doc = tomllib.loads(tomli_w.dumps(RESOLVED[name]))  # a deep copy
+    for path in draw(st.lists(st.sampled_from(NUMERIC_PATHS[name]), min_size=1, max_size=3, unique=True)):
+        _at(doc, path[:-1])[path[-1]] = draw(_bad_numbers)
+    return doc
+
+
+def _set(doc: dict, dotted: str, value) -> dict:
+    doc = tomllib.loads(tomli_w.dumps(doc))
+    *head, last = dotted.split(".")
+    node = doc
+    for k in head:
+        node = node[int(k)] if k.isdigit() else node[k]
+    node[int(last) if last.isdigit() else last] = value
+    return doc
+
+
+# Each of these crashed `check` or `run` with a traceback once.
+CRASHED_ONCE = {
+    "input_delay.toml": ("seed_reproduction.toml", "plant.vcm.input_delay_s", 1e308, "plant.vcm.input_delay_s"),
+    "rpm.toml": ("seed_reproduction.toml", "timing.rpm", 1e308, "timing"),
+    "mode.toml": ("seed_reproduction.toml", "plant.vcm.modes.0.freq_hz", 1e308, "plant.vcm"),
+    "notch.toml": ("seed_reproduction.toml", "design.vcm.notches.0.zeta_pole", 1e308, "design.vcm"),
+    "flutter.toml": ("seed_cases.toml", "validation.flutter_scale", 1e308, "validation"),
+    "seed.toml": ("seed_cases.toml", "validation.seed", -1, "validation.seed"),
+    "n0.toml": ("redesign_vcm_q.toml", "design.pzt_rdob.n0", 2**63 - 1, "design.pzt_rdob.n0"),
+    "sectors.toml": ("seed_cases.toml", "timing.sectors", 10**6, "timing.sectors"),
+}
+
+
+@FUZZ
+@given(doc=numeric_mutant())
+@example(doc=_set(RESOLVED["seed_reproduction.toml"], "plant.vcm.input_delay_s", 1e308))
+@example(doc=_set(RESOLVED["seed_reproduction.toml"], "timing.rpm", 1e308))
+@example(doc=_set(RESOLVED["seed_cases.toml"], "validation.revolutions", 2**63 - 1))
+def test_numeric_mutant_is_a_problem_or_a_problem_error(workdir, doc):
+    p = workdir / "numeric.toml"
+    p.write_text(tomli_w.dumps(doc), encoding="utf-8")
+    check_file(p)
+
+
+def test_check_refuses_what_crashed_once_in_a_subprocess(tmp_path):
+    """The mutants that once gave a traceback, through ``python -m dualservo.cli check``."""
+    paths = []
+    for name, (source, key, value, _) in CRASHED_ONCE.items():
+        p = tmp_path / name
+        p.write_text(tomli_w.dumps(_set(RESOLVED[source], key, value)), encoding="utf-8")
+        paths.append(str(p))
+    run = subprocess.run(
+        [sys.executable, "-m", "dualservo.cli", "check", *paths],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert run.returncode == 2, run
+    assert "Traceback" not in run.stderr + run.stdout, run.stderr
+    assert run.stdout == "", f"a mutant passed check: {run.stdout}"
+    keys: dict[str, list[str]] = {}
+    for line in run.stderr.splitlines():
+        m = _LINE.match(line)
+        assert m, f"not an `error: FILE: KEY: reason` line: {line!r}"
+        keys.setdefault(Path(m["file"]).name, []).append(m["key"])
+    for name, (_, key, value, where) in CRASHED_ONCE.items():
+        assert any(k.startswith(where) for k in keys.get(name, [])), f"{key} = {value}: {keys.get(name)}"
 
 
 @st.composite
