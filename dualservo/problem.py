@@ -368,7 +368,9 @@ class CandidateSpec(_Strict):
     """A controller configuration to judge: stages and which RDOBs are on."""
 
     name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="unique name, [a-z0-9_]+")
-    role: Literal["baseline", "candidate"] = Field("candidate", description="the baseline: the design every candidate is compared with")
+    role: Literal["baseline", "candidate"] = Field(
+        "candidate", description="the baseline: the design every candidate is compared with"
+    )
     stages: Literal["single", "dual"] = Field("dual", description="VCM only, or VCM + PZT")
     vcm_rdob: bool = Field(False, description="RDOB on the VCM loop (Figs. 12-13)")
     pzt_rdob: bool = Field(False, description="RDOB on the PZT loop (Fig. 14)")
