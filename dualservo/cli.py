@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -124,7 +125,11 @@ def _cmd_check(args: argparse.Namespace) -> int:
     status = 0
     for path in _problems(args.problems):
         try:
-            check_problem(path)
+            # stderr carries the error lines only: numpy's and scipy's overflow warnings on
+            # the values being judged are not verdicts (a run shows them for a file it runs)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                check_problem(path)
             print(f"ok: {path}")
         except ProblemError as exc:
             for line in exc.lines():
