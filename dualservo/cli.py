@@ -79,14 +79,14 @@ def _f(x) -> str:
 
 
 def check_problem(path: str | Path) -> Built:
-    """What ``dualservo check`` does with one problem file: everything ``run`` does
-    before it designs or simulates, so that a file ``run`` would refuse is refused.
+    """What ``dualservo check`` does with one problem file: what a run does before it
+    designs or simulates, so that a file a run would fail on fails here, as bad input.
 
     Loads and validates the file, builds the design (:func:`dualservo.build.build`: the
-    plants and their ZOH models, the controllers, RDOBs, candidates and the plant set)
-    and, for a problem with a ``[validation]`` section, draws two revolutions of its
-    disturbances: the same generators as the run's realisation, which differs only in
-    length (bounded by the schema).
+    nominal plants and their ZOH models, the controllers, RDOBs, candidates and the
+    plant set, each case's continuous model checked finite) and, for a problem with a
+    ``[validation]`` section, draws two revolutions of its disturbances: the run's
+    generators, whose realisation differs only in length (bounded by the schema).
 
     Parameters
     ----------

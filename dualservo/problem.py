@@ -97,8 +97,8 @@ class TimingSpec(_Strict):
     def _finite_rate(self) -> TimingSpec:
         # The sector rate rpm*sectors/60 is used beside 1/T (the seed checks compare
         # them), so it must be finite too when sample_time_s is given.
-        for name, rate in (("the sample rate 1/T", _reciprocal(self.dt)), ("the sector rate rpm*sectors/60",
-                                                                           self.rpm * self.sectors / 60.0)):
+        sample_rate, sector_rate = _reciprocal(self.dt), self.rpm * self.sectors / 60.0
+        for name, rate in (("the sample rate 1/T", sample_rate), ("the sector rate rpm*sectors/60", sector_rate)):
             if not (math.isfinite(rate) and rate > 0):
                 raise ValueError(
                     f"{name} is not a finite positive rate (rpm = {self.rpm}, sectors = {self.sectors}, "
