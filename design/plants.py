@@ -15,6 +15,8 @@ import control
 import numpy as np
 import scipy.linalg as sla
 
+from design.lti import pure_delay
+
 __all__ = [
     "resonance_inverse",
     "Mode",
@@ -74,6 +76,13 @@ class ModalPlant:
         Pure input delay [s] (computation and hold); discretised exactly.
     loop_gain : float
         Multiplier on the whole plant (the benchmark's loop-gain variation).
+
+    Raises
+    ------
+    ValueError
+        If the input delay is negative or the continuous realisation
+        (:func:`continuous_ss`) is not finite (a frequency, damping or gain so large
+        that ``w^2``, ``2 zeta w`` or a mode numerator overflows).
     """
 
     rigid: Literal["double_integrator", "static"]
@@ -86,6 +95,14 @@ class ModalPlant:
     def __post_init__(self) -> None:
         if self.input_delay_s < 0:
             raise ValueError(f"input delay must be >= 0 s, got {self.input_delay_s}")
+        with np.errstate(over="ignore", invalid="ignore"):  # the overflow is the error raised
+            finite = all(np.all(np.isfinite(m)) for m in continuous_ss(self))
+        if not finite:
+            raise ValueError(
+                f"the continuous model overflows (gain {self.gain:g}, loop gain {self.loop_gain:g}, modes "
+                f"{[(m.freq_hz, m.damping, m.gain) for m in self.modes]}): its state-space entries 2 pi f, "
+                "2 zeta w, the mode numerators and the gain must be finite"
+            )
 
     def mode_numerators(self) -> np.ndarray:
         """``n_i`` of every mode, shape (n_modes,)."""
@@ -173,7 +190,27 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     ``x+ = Phi x + Gamma_0 u(k-d) + Gamma_1 u(k-d-1)`` with
     ``Gamma_0 = int_0^{dt-theta} e^{As} ds B`` and
     ``Gamma_1 = e^{A(dt-theta)} int_0^{theta} e^{As} ds B``; the past inputs become
-    states (a fractional-delay ZOH, Franklin-Powell-Workman ch. 4).
+    states (a fractional-delay ZOH, Franklin-Powell-Workman ch. 4). A ``theta``
+    within 1e-8 s of 0 or of ``dt`` is taken as a whole number of samples, so that a
+    delay of ``n dt`` is ``n`` shift states whatever the rounding of ``n dt``.
+
+    Parameters
+    ----------
+    plant : ModalPlant
+        The continuous plant, its input delay ``plant.input_delay_s`` [s] included.
+    dt : float
+        Sample time [s].
+
+    Returns
+    -------
+    control.StateSpace
+        SISO, sample time ``dt``: the ZOH states, one state for a fractional delay,
+        then ``d`` shift-register states in front (:func:`design.lti.pure_delay`).
+
+    Raises
+    ------
+    ValueError
+        If ``dt`` is not positive, or the ZOH model is not finite.
     """
     if not dt > 0:
         raise ValueError(f"sample time must be > 0 s, got {dt}")
@@ -182,14 +219,23 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     whole, frac = divmod(plant.input_delay_s, dt)
     d = int(round(whole))
     theta = float(frac)
+    # a whole number of samples n T comes back from divmod a rounding error either side
     if np.isclose(theta, dt):
         d, theta = d + 1, 0.0
+    elif np.isclose(theta, 0.0):
+        theta = 0.0
     Phi, Gam = _zoh_integrals(A, B, dt)
+    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam))):
+        raise ValueError(
+            f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows for modes up to "
+            f"{max((m.freq_hz for m in plant.modes), default=0):g} Hz, damping up to "
+            f"{max((m.damping for m in plant.modes), default=0):g}, gain {plant.gain * plant.loop_gain:g}"
+        )
     if theta == 0.0:
         sys = control.ss(Phi, Gam, C, D, dt) if n else control.ss([], [], [], D, dt)
         if d == 0:
             return sys
-        return control.series(_shift(d, dt), sys)
+        return control.series(pure_delay(d, dt), sys)
     Phi_a, Gam0 = _zoh_integrals(A, B, dt - theta)
     _, Gam_t = _zoh_integrals(A, B, theta)
     Gam1 = Phi_a @ Gam_t
@@ -204,16 +250,7 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     sys = control.ss(Aa, Ba, Ca, Da, dt)
     if d == 0:
         return sys
-    return control.series(_shift(d, dt), sys)
-
-
-def _shift(d: int, dt: float) -> control.StateSpace:
-    A = np.eye(d, k=-1)
-    B = np.zeros((d, 1))
-    B[0, 0] = 1.0
-    C = np.zeros((1, d))
-    C[0, -1] = 1.0
-    return control.ss(A, B, C, [[0.0]], dt)
+    return control.series(pure_delay(d, dt), sys)
 
 
 def resonance_inverse(plant: ModalPlant, nominal_gain: float, dt: float) -> control.StateSpace:

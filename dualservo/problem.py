@@ -23,8 +23,21 @@ __all__ = [
     "Problem",
     "load_problem",
     "parse_problem",
+    "read_problem_data",
     "as_written_problem",
 ]
+
+
+# Sizes of the derived quantities a run builds, beyond which a value is not a design
+# but a typing slip (1e308 where 1e-5 was meant): refused as bad input, since they
+# would otherwise overflow, or exhaust memory, far inside a run.
+MAX_INPUT_DELAY_SAMPLES = 100
+"""Longest input delay [samples of T]: each sample of delay is one more plant state."""
+MAX_SECTORS = 2000
+"""Most servo sectors a revolution, and the longest RDOB period [samples]: the period
+``z^-N`` is ``N`` states of every closed loop."""
+MAX_SIMULATED_SAMPLES = 10_000_000
+"""Longest time simulation [samples]: each disturbance source is one float64 array of it."""
 
 
 class ProblemError(ValueError):
@@ -73,7 +86,7 @@ class TimingSpec(_Strict):
     """Spindle speed, servo sectors and the PES sample time."""
 
     rpm: PositiveFloat = Field(7200.0, description="spindle speed [rev/min]")
-    sectors: Annotated[int, Field(ge=1)] = Field(220, description="servo sectors per revolution [-]")
+    sectors: Annotated[int, Field(ge=1, le=MAX_SECTORS)] = Field(220, description="servo sectors per revolution [-]")
     sample_time_s: PositiveFloat | None = Field(
         None, description="PES sample time [s]; default 60/(rpm*sectors)"
     )
@@ -84,19 +97,50 @@ class TimingSpec(_Strict):
 
     @model_validator(mode="after")
     def _finite_rate(self) -> TimingSpec:
-        try:
-            rate = 1.0 / self.dt
-        except (OverflowError, ZeroDivisionError):
-            rate = math.inf
-        if not math.isfinite(rate):
-            raise ValueError(
-                f"the sample rate 1/T is not finite (rpm = {self.rpm}, sectors = {self.sectors}, "
-                f"sample_time_s = {self.sample_time_s}); give a realistic sample time"
-            )
+        # The sector rate rpm*sectors/60 is used beside 1/T (the seed checks compare
+        # them), so it must be finite too when sample_time_s is given.
+        sample_rate, sector_rate = _reciprocal(self.dt), self.rpm * self.sectors / 60.0
+        for name, rate in (("the sample rate 1/T", sample_rate), ("the sector rate rpm*sectors/60", sector_rate)):
+            if not (math.isfinite(rate) and rate > 0):
+                raise ValueError(
+                    f"{name} is not a finite positive rate (rpm = {self.rpm}, sectors = {self.sectors}, "
+                    f"sample_time_s = {self.sample_time_s}); give a realistic spindle speed and sample time"
+                )
         return self
 
 
-class VcmPlantSpec(_Strict):
+def _reciprocal(x: float) -> float:
+    try:
+        return 1.0 / x
+    except (OverflowError, ZeroDivisionError):
+        return math.inf
+
+
+class _DelayedInput(_Strict):
+    """An actuator's input delay, in seconds or in samples of the PES sample time."""
+
+    input_delay_s: NonNegFloat | None = Field(
+        None, description=f"input delay (computation and hold) [s], at most {MAX_INPUT_DELAY_SAMPLES} samples of T; "
+        "or give input_delay_samples (neither: no delay)"
+    )
+    input_delay_samples: Annotated[int, Field(ge=0, le=MAX_INPUT_DELAY_SAMPLES)] | None = Field(
+        None, description="input delay in whole samples of the PES sample time T [samples]; or give input_delay_s"
+    )
+
+    @model_validator(mode="after")
+    def _one_delay(self) -> _DelayedInput:
+        if self.input_delay_s is not None and self.input_delay_samples is not None:
+            raise ValueError("give the input delay once: input_delay_s or input_delay_samples, not both")
+        return self
+
+    def input_delay(self, dt: float) -> float:
+        """The input delay [s] at the PES sample time ``dt`` [s]."""
+        if self.input_delay_samples is not None:
+            return self.input_delay_samples * dt
+        return self.input_delay_s or 0.0
+
+
+class VcmPlantSpec(_DelayedInput):
     """Full-order VCM model, eq. (1): ``K_V/s^2 + sum of modes``, ``K_V = k_v k_y``."""
 
     kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v [m/(s^2 A)]")
@@ -104,18 +148,16 @@ class VcmPlantSpec(_Strict):
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
     )
-    input_delay_s: NonNegFloat = Field(0.0, description="input delay (computation and hold) [s]")
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
 
 
-class PztPlantSpec(_Strict):
+class PztPlantSpec(_DelayedInput):
     """Full-order PZT model, eq. (2): ``K_p + sum of modes``."""
 
     kp_track_per_V: PositiveFloat = Field(description="static gain K_p [track/V]")
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
     )
-    input_delay_s: NonNegFloat = Field(0.0, description="input delay [s]; eq. (5) implies one sample")
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
 
 
@@ -130,7 +172,9 @@ class PlantSetSpec(_Strict):
     """Which plants every candidate is judged on (the benchmark's Ver.2 set by default)."""
 
     variations: Literal["ver2", "nominal"] = Field("ver2", description="NSS Ver.2 18-plant set, or nominal only")
-    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field([1.0, 1.1, 0.9], description="loop-gain multipliers [-]")
+    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
+        [1.0, 1.1, 0.9], description="loop-gain multipliers [-]"
+    )
 
 
 class NotchParams(_Strict):
@@ -140,7 +184,9 @@ class NotchParams(_Strict):
     freq_hz: PositiveFloat = Field(description="zero (centre) frequency w_z/2pi [Hz], below Nyquist")
     zeta_zero: NonNegFloat = Field(description="zero damping [-]")
     zeta_pole: PositiveFloat = Field(description="pole damping [-]")
-    pole_freq_hz: PositiveFloat | None = Field(None, description="pole frequency w_p/2pi [Hz]; default freq_hz (a notch)")
+    pole_freq_hz: PositiveFloat | None = Field(
+        None, description="pole frequency w_p/2pi [Hz]; default freq_hz (a notch)"
+    )
 
 
 class LtrSpec(_Strict):
@@ -189,10 +235,12 @@ class RdobSpec(_Strict):
     """Enhanced RDOB, eq. (36)-(38)."""
 
     alpha: Annotated[float, Field(ge=0, lt=1)] = Field(description="tuning parameter alpha in [0, 1) [-]")
-    period_samples: Annotated[int, Field(ge=1)] | None = Field(
+    period_samples: Annotated[int, Field(ge=1, le=MAX_SECTORS)] | None = Field(
         None, description="disturbance period N [samples]; default the servo sectors"
     )
-    n0: Annotated[int, Field(ge=0)] = Field(description="order of the zero-phase low-pass q0, eq. (37) [-]")
+    n0: Annotated[int, Field(ge=0, le=MAX_SECTORS)] = Field(
+        description="order of the zero-phase low-pass q0, eq. (37) [-]; its n0 forward steps come out of the period"
+    )
     band_hz: Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)] | None = Field(
         None, description="zero-phase Butterworth band-pass edges, eq. (38) [Hz]"
     )
@@ -221,11 +269,13 @@ class ValidationSpec(_Strict):
     """Time-domain judgement by the benchmark's protocol (``hdd_benchmark.md``)."""
 
     revolutions: Annotated[int, Field(ge=1)] = Field(1000, description="simulated revolutions [-]")
-    seed: int = Field(1, description="seed of the disturbance realisation (numpy SeedSequence) [-]")
-    extra_seeds: Annotated[list[int], Field(max_length=64)] = Field(
+    seed: Annotated[int, Field(ge=0)] = Field(
+        1, description="seed of the disturbance realisation (numpy SeedSequence) [-]"
+    )
+    extra_seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=64)] = Field(
         default_factory=list,
-        description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the headline "
-        "metrics stay those of `seed`",
+        description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the "
+        "headline metrics stay those of `seed`",
     )
     sources: list[Literal["sensor_noise", "force", "flutter", "rro"]] = Field(
         ["sensor_noise", "force", "flutter", "rro"], description="disturbance sources switched on"
@@ -320,7 +370,9 @@ class CandidateSpec(_Strict):
     """A controller configuration to judge: stages and which RDOBs are on."""
 
     name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="unique name, [a-z0-9_]+")
-    role: Literal["baseline", "candidate"] = Field("candidate", description="the baseline is the report's design")
+    role: Literal["baseline", "candidate"] = Field(
+        "candidate", description="the baseline: the design every candidate is compared with"
+    )
     stages: Literal["single", "dual"] = Field("dual", description="VCM only, or VCM + PZT")
     vcm_rdob: bool = Field(False, description="RDOB on the VCM loop (Figs. 12-13)")
     pzt_rdob: bool = Field(False, description="RDOB on the PZT loop (Fig. 14)")
@@ -338,7 +390,9 @@ class Problem(_Strict):
     plant: PlantSpec = Field(default_factory=PlantSpec)
     plant_set: PlantSetSpec = Field(default_factory=PlantSetSpec)
     design: DesignSpec = Field(default_factory=DesignSpec)
-    candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(description="at least one, exactly one baseline")
+    candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(
+        description="at least one, exactly one baseline"
+    )
     validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
     redesign: RedesignSpec | None = Field(None, description="the convex redesign (kind redesign)")
     constraints: list[ConstraintSpec] = Field(default_factory=list, description="checked on every candidate")
@@ -391,13 +445,23 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
         if c.vcm_rdob and p.design.vcm_rdob is None:
             errors.append((f"candidates.{c.name}", "vcm_rdob = true needs a [design.vcm_rdob] section"))
         if c.pzt_rdob and (p.design.pzt_rdob is None or c.stages != "dual"):
-            errors.append((f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]"))
+            errors.append(
+                (f"candidates.{c.name}", "pzt_rdob = true needs a dual-stage candidate and [design.pzt_rdob]")
+            )
+    for name, spec in (("plant.vcm", p.plant.vcm), ("plant.pzt", p.plant.pzt)):
+        if spec is not None and spec.input_delay_s is not None and spec.input_delay_s / dt > MAX_INPUT_DELAY_SAMPLES:
+            errors.append((f"{name}.input_delay_s", f"{spec.input_delay_s} s is {spec.input_delay_s / dt:.4g} samples "
+                           f"of T = {dt:.6g} s; at most {MAX_INPUT_DELAY_SAMPLES} samples"))
     if p.validation is not None:
         n = p.validation.revolutions * p.timing.sectors
+        if n > MAX_SIMULATED_SAMPLES:
+            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions of {p.timing.sectors} "
+                           f"sectors are {n} samples; at most {MAX_SIMULATED_SAMPLES} are simulated"))
         kept = (n - int(np.ceil(10e-3 / dt - 1e-9))) // p.timing.sectors
         if kept < 2:
-            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} whole "
-                           "revolutions after the first 10 ms are discarded; at least 2 are needed for RPE and NRPE"))
+            errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions leave {max(kept, 0)} "
+                           "whole revolutions after the first 10 ms are discarded; at least 2 are needed for RPE "
+                           "and NRPE"))
     if p.redesign is not None:
         r = p.redesign
         if len(set(r.loops)) != len(r.loops):
@@ -406,14 +470,18 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
             errors.append(("redesign.refine_loops", f"{r.refine_loops} is not a subset of loops {r.loops}"))
         for loop in r.loops:
             if getattr(p.design, f"{loop}_rdob") is None:
-                errors.append(("redesign.loops", f"redesigning the {loop} loop needs a [design.{loop}_rdob] to start from"))
+                errors.append(
+                    ("redesign.loops", f"redesigning the {loop} loop needs a [design.{loop}_rdob] to start from")
+                )
         base = next((c for c in p.candidates if c.role == "baseline"), None)
         for c in p.candidates:
             if c.source == "refined" and not r.refine:
                 errors.append((f"candidates.{c.name}", "source = 'refined' needs redesign.refine = true"))
             if c.source != "design" and base is not None and (c.stages, c.vcm_rdob, c.pzt_rdob) != (
                     base.stages, base.vcm_rdob, base.pzt_rdob):
-                errors.append((f"candidates.{c.name}", "a convex or refined candidate has the baseline's stages and RDOBs"))
+                errors.append(
+                    (f"candidates.{c.name}", "a convex or refined candidate has the baseline's stages and RDOBs")
+                )
         if r.low_band_hz >= nyq:
             errors.append(("redesign.low_band_hz", f"{r.low_band_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
         N = p.timing.sectors
@@ -453,10 +521,20 @@ def parse_problem(data: dict, path: str = "<problem>") -> Problem:
     return problem
 
 
+# Keys that give one quantity in alternative forms: a file giving one replaces the
+# base's value in any form.
+_ALTERNATIVES = (frozenset({"input_delay_s", "input_delay_samples"}),)
+
+
 def _merge(base: dict, over: dict) -> dict:
     """Tables merge key by key; ``[[assumptions]]`` merge by their ``key`` (an entry
-    for the same key replaces, a new one is appended); any other value replaces."""
+    for the same key replaces, a new one is appended); any other value replaces, a key
+    of :data:`_ALTERNATIVES` replacing its alternatives too."""
     out = dict(base)
+    for group in _ALTERNATIVES:
+        if group & over.keys():
+            for k in group - over.keys():
+                out.pop(k, None)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = _merge(out[k], v)
@@ -499,16 +577,45 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     return _merge(_read_toml(base_path, seen + (base_path,)), data)
 
 
-def load_problem(path: str | Path) -> Problem:
-    """Read and validate a problem file.
+def read_problem_data(path: str | Path) -> dict:
+    """A problem file's data with ``extends`` resolved, not yet validated.
 
-    ``extends = "other.toml"`` starts from another problem (relative path): its tables
-    are merged key by key with this file's, its ``[[assumptions]]`` by their ``key``,
-    and this file's other values replace its.
+    ``extends = "other.toml"`` starts from another problem (a path relative to the
+    file): its tables are merged key by key with this file's, its ``[[assumptions]]``
+    by their ``key``, and this file's other values replace its; the chain is followed
+    to its root (at most 8 files deep) and ``extends`` itself is removed. The result is
+    what :func:`parse_problem` validates, and can be edited and written back as TOML as
+    a self-contained problem.
+
+    Parameters
+    ----------
+    path : str or Path
+        The problem file.
+
+    Returns
+    -------
+    dict
+        The parsed TOML document, every base merged in.
+
+    Raises
+    ------
+    ProblemError
+        If a file cannot be read or is not TOML, or ``extends`` names no usable file
+        or forms a cycle.
     """
     path = Path(path)
-    data = _read_toml(path, (path.resolve(),))
-    return parse_problem(data, str(path))
+    return _read_toml(path, (path.resolve(),))
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file (``extends`` resolved as :func:`read_problem_data` does).
+
+    Raises
+    ------
+    ProblemError
+        One ``(dotted key, reason)`` per error found.
+    """
+    return parse_problem(read_problem_data(path), str(path))
 
 
 def _set_dotted(d: dict, key: str, value) -> None:
