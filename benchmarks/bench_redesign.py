@@ -15,7 +15,7 @@ from design.convex import SOLVER_OPTIONS, QLimits, cosine_basis, solve_rdob_q
 from design.passes import loop_problem
 from design.refine import refine_numerator
 from dualservo.build import build
-from dualservo.problem import _read_toml, parse_problem
+from dualservo.problem import parse_problem, read_problem_data
 from dualservo.redesign import redesign_inputs, redesign_settings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def instance(n_log: int, per_harmonic: int, half_taps: int):
     path = ROOT / "problems" / "redesign_vcm_q.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     data["redesign"].update({"grid_log_points": n_log, "grid_points_per_harmonic": per_harmonic,
                              "vcm_half_taps": half_taps})
     b = build(parse_problem(data, str(path)), str(path))
@@ -62,7 +62,7 @@ def joint_ldl() -> None:
     """Clarabel's defaults against the project's LDL settings on redesign_joint's PZT
     problem (401 taps, first exact pass), the same data and limits."""
     path = ROOT / "problems" / "redesign_joint.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     b = build(parse_problem(data, str(path)), str(path))
     prep = redesign_inputs(b)
     base = b.candidates[b.baseline_name]

@@ -65,6 +65,8 @@ def sensitivity(
     lv = cv * pv
     if cm is None:
         return 1 / (1 + lv)
+    if pm is None or pm_hat is None:
+        raise ValueError("eq. (8) of a dual-stage loop needs pm and pm_hat with cm")
     return 1 / ((1 + lv) * (1 + cm * pm) + lv * cm * (pm_hat - pm))
 
 

@@ -38,7 +38,7 @@ def as_ss(sys: control.StateSpace | control.TransferFunction | float, dt: float)
     A scalar becomes a static gain. A transfer function is converted once; callers
     should build high-order systems in state space from the start.
     """
-    if np.isscalar(sys):
+    if isinstance(sys, (int, float, np.integer, np.floating)):
         return control.ss([], [], [], [[float(sys)]], dt)
     if isinstance(sys, control.TransferFunction):
         sys = control.tf2ss(sys)

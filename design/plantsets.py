@@ -68,10 +68,10 @@ class VariationTable:
                     raise DesignError(f"{name}[{i}] has {len(s)} values for {n_modes} modes")
         rows = self.rows
         if rows is None:
-            rows = tuple(product(*(range(1, len(f) + 1) for f in fam)))  # type: ignore[assignment]
+            rows = tuple((i, j, k) for i, j, k in product(*(range(1, len(f) + 1) for f in fam)))
         out = []
         for r, row in enumerate(rows):
-            for k, (idx, family, name) in enumerate(zip(row, fam, ("frequency", "damping", "gain"))):
+            for idx, family, name in zip(row, fam, ("frequency", "damping", "gain")):
                 if not 1 <= idx <= len(family):
                     raise DesignError(f"rows[{r}] names {name} set {idx}; there are {len(family)}")
             out.append((fam[0][row[0] - 1], fam[1][row[1] - 1], fam[2][row[2] - 1]))
@@ -208,8 +208,8 @@ def random_population(
         dv, dp = draw(sv), draw(sp)
         lg = 1 + float(draw(np.array([loop_gain_pct]))[0]) / 100
         try:
-            v = vary(vcm, *dv, loop_gain=lg)
-            p = None if pzt is None else vary(pzt, *dp, loop_gain=lg)
+            v = vary(vcm, dv[0], dv[1], dv[2], loop_gain=lg)
+            p = None if pzt is None else vary(pzt, dp[0], dp[1], dp[2], loop_gain=lg)
         except DesignError as exc:
             raise DesignError(f"draw {k}: {exc}") from None
         cases.append(PlantCase(f"draw{k:04d}", v, p, meta={"draw": k, "loop_gain": lg}))

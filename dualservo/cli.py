@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from dualservo.build import Built
+    pass
 
-__all__ = ["main", "check_problem"]
+__all__ = ["main"]
 
 
 def _problems(paths: list[str]) -> list[Path]:
@@ -78,48 +78,8 @@ def _f(x) -> str:
     return "-" if x is None else f"{x:.3f}"
 
 
-def check_problem(path: str | Path) -> Built:
-    """What ``dualservo check`` does with one problem file: what a run does before it
-    designs or simulates, so that a file a run would fail on fails here, as bad input.
-
-    Loads and validates the file, builds the design (:func:`dualservo.build.build`: the
-    nominal plants and their ZOH models, the controllers, RDOBs, candidates and the
-    plant set, each case's continuous model checked finite) and, for a problem with a
-    ``[validation]`` section, draws two revolutions of its disturbances: the run's
-    generators, whose realisation differs only in length (bounded by the schema).
-
-    Parameters
-    ----------
-    path : str or Path
-        The problem file.
-
-    Returns
-    -------
-    Built
-        The built problem.
-
-    Raises
-    ------
-    ProblemError
-        Every error found, one ``(key, reason)`` each; a disturbance generator that
-        fails on the ``[validation]`` values is keyed ``validation``.
-    """
-    from dualservo.build import build
-    from dualservo.problem import ProblemError, load_problem
-    from validation.disturbances import generate
-    from validation.study import disturbance_model
-
-    built = build(load_problem(path), str(path))
-    spec, period = built.problem.validation, built.problem.timing.sectors
-    if spec is not None:
-        try:
-            generate(disturbance_model(spec), built.dt, 2 * period, period=period)
-        except (ValueError, ArithmeticError) as exc:
-            raise ProblemError(str(path), [("validation", f"the disturbances cannot be generated: {exc}")]) from None
-    return built
-
-
 def _cmd_check(args: argparse.Namespace) -> int:
+    from dualservo.pipeline import check_problem
     from dualservo.problem import ProblemError
 
     status = 0

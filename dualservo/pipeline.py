@@ -8,17 +8,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from dualservo.build import build
+from dualservo.build import Built, build
 from dualservo.export import closed_loop_arrays, filters_document
 from dualservo.firmware import c_header, mat_bytes
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import ProblemError, load_problem
 from dualservo.redesign import run_redesign
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
+from validation.disturbances import generate
 from validation.quantisation import quantisation_effects, quantisation_key
 from validation.report import plotly_js_path
+from validation.study import disturbance_model
 
-__all__ = ["Outcome", "RUNNERS", "run_problem", "write_index"]
+__all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
 
 
 @dataclass
@@ -40,6 +42,42 @@ RUNNERS: dict[str, Callable[..., KindResult]] = {
 }
 
 
+def check_problem(path: str | Path) -> Built:
+    """What ``dualservo check`` does with one problem file: what a run does before it
+    designs or simulates, so that a file a run would fail on fails here, as bad input.
+
+    Loads and validates the file, builds the design (:func:`dualservo.build.build`: the
+    nominal plants and their ZOH models, the controllers, RDOBs, candidates and the
+    plant set, each case's continuous model checked finite) and, for a problem with a
+    ``[validation]`` section, draws two revolutions of its disturbances: the run's
+    generators, whose realisation differs only in length (bounded by the schema).
+
+    Parameters
+    ----------
+    path : str or Path
+        The problem file.
+
+    Returns
+    -------
+    Built
+        The built problem.
+
+    Raises
+    ------
+    ProblemError
+        Every error found, one ``(key, reason)`` each; a disturbance generator that
+        fails on the ``[validation]`` values is keyed ``validation``.
+    """
+    built = build(load_problem(path), str(path))
+    spec, period = built.problem.validation, built.problem.timing.sectors
+    if spec is not None:
+        try:
+            generate(disturbance_model(spec), built.dt, 2 * period, period=period)
+        except (ValueError, ArithmeticError) as exc:
+            raise ProblemError(str(path), [("validation", f"the disturbances cannot be generated: {exc}")]) from None
+    return built
+
+
 def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False, cache=None,
                 quantisation: bool = True) -> Outcome:
     """Run one problem file; on bad input nothing of it is written. ``quantisation``
@@ -47,13 +85,12 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     t0 = time.perf_counter()
     name = Path(path).stem
     try:
-        problem = load_problem(path)
-        built = build(problem, str(path))
+        built = check_problem(path)
     except ProblemError as exc:
         return Outcome(str(path), name, 2, exc.lines())
     timings: dict[str, float] = {}
     try:
-        kind = RUNNERS[problem.kind](built, str(path), timings, jobs=jobs, progress=progress, cache=cache)
+        kind = RUNNERS[built.problem.kind](built, str(path), timings, jobs=jobs, progress=progress, cache=cache)
     except ProblemError as exc:
         return Outcome(str(path), name, 2, exc.lines())
     result, html_text, summary = kind.result, kind.html, kind.summary

@@ -1,5 +1,6 @@
 """Problem kind ``redesign``: the RDOB numerators (VCM-loop Q, PZT band shaping)
-redesigned by :mod:`design.passes` around the problem's baseline, optionally refined to
+redesigned by :mod:`design.passes` around the problem's baseline (for the bundled
+problems the robust reconstruction of the report's design), optionally refined to
 low-order IIR filters, then every candidate judged against the baseline on the whole
 plant set (:mod:`validation.judge`).
 

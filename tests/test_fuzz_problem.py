@@ -3,7 +3,7 @@
 Starts from the real ``problems/*.toml`` parsed to dicts, mutates them (keys deleted,
 added and renamed, values replaced by values of other types, NaN, inf, negatives, huge
 numbers, empty strings and nested garbage, arrays truncated), writes them back as TOML
-and checks what ``dualservo check`` does with them (:func:`dualservo.cli.check_problem`:
+and checks what ``dualservo check`` does with them (:func:`dualservo.pipeline.check_problem`:
 load, build, draw the disturbances). Mutates every number of every problem, its
 ``extends`` resolved, into values that pass the schema's types but may break a derived
 quantity (0, -1, 1e308, 1e-308, huge and negative integers, NaN-like strings, random
@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from dualservo.build import build
-from dualservo.cli import check_problem
+from dualservo.pipeline import check_problem
 from dualservo.problem import Problem, ProblemError, load_problem, read_problem_data
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,7 +14,7 @@ from design.errors import InfeasibleError
 from design.passes import convex_redesign, loop_problem
 from design.plants import discretize
 from dualservo.build import build
-from dualservo.problem import ProblemError, _read_toml, parse_problem
+from dualservo.problem import ProblemError, parse_problem, read_problem_data
 from dualservo.redesign import redesign_inputs, redesign_settings
 from validation.disturbances import DisturbanceModel, generate
 from validation.spectral import nrro_weight, rro_harmonic_power
@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _small(loops=("vcm",), **redesign) -> object:
     """redesign_vcm_q on the nominal plant with a coarse grid (fast)."""
     path = ROOT / "problems" / "redesign_vcm_q.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     data["plant_set"] = {"variations": "nominal", "loop_gains": [1.0]}
     data["redesign"].update({"loops": list(loops), "grid_log_points": 300, "grid_points_per_harmonic": 3,
                              "vcm_half_taps": 12, "pzt_half_taps": 20, **redesign})
@@ -162,7 +162,7 @@ def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     from validation.bounds import benchmark_generalized_plant, nrro_h2_limit
 
     path = ROOT / "problems" / "seed_cases.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     b = build(parse_problem(data, str(path)), str(path))
     v0 = replace(b.vcm_plant, input_delay_s=0.0, mode_numerator="k_g")
     pv = discretize(v0, b.dt)
@@ -180,7 +180,7 @@ def test_redesign_schema_rejects_bad_values():
                                ("mismatch_gamma", 1.5, "redesign.mismatch_gamma"),
                                ("loops", ["vcm", "vcm"], "redesign.loops"),
                                ("refine_loops", ["pzt"], "redesign.refine_loops")):
-        data = _read_toml(path, (path.resolve(),))
+        data = read_problem_data(path)
         data["redesign"][key] = value
         with pytest.raises(ProblemError) as exc:
             parse_problem(data, str(path))
@@ -191,7 +191,7 @@ def test_robust_objective_does_not_worsen_the_worst_plants():
     # pes_variance_worst: the mean predicted PES variance over the nominal and the plants
     # worst for the baseline; the optimum is no worse there than the baseline's q0.
     path = ROOT / "problems" / "redesign_vcm_q.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     data["plant_set"] = {"variations": "ver2", "loop_gains": [1.0]}
     data["redesign"].update({"grid_log_points": 300, "grid_points_per_harmonic": 3, "vcm_half_taps": 12,
                              "objective": "pes_variance_worst", "worst_plants": 3})
@@ -210,7 +210,7 @@ def test_an_exact_pass_is_a_majorise_minimise_step(objective):
     # and p* <= the exact objective at the point (a feasible start), so no pass loses.
     # The robust case runs on plants at gain 1.1, where |1 + beta h| moves the most.
     path = ROOT / "problems" / "redesign_vcm_q.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     data["plant_set"] = {"variations": "ver2", "loop_gains": [1.1]}
     data["redesign"].update({"grid_log_points": 300, "grid_points_per_harmonic": 3, "vcm_half_taps": 12,
                              "objective": objective, "worst_plants": 2})

@@ -9,14 +9,14 @@ from pathlib import Path
 import tomli_w
 
 from dualservo.pipeline import run_problem
-from dualservo.problem import _read_toml
+from dualservo.problem import read_problem_data
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_extra_seeds_are_simulated_and_reported(tmp_path):
     path = ROOT / "problems" / "seed_cases.toml"
-    data = _read_toml(path, (path.resolve(),))
+    data = read_problem_data(path)
     data["plant_set"] = {"variations": "nominal", "loop_gains": [1.0, 1.1]}
     data["validation"].update({"revolutions": 8, "extra_seeds": [11, 12]})
     data["candidates"] = [c for c in data["candidates"] if c["name"] in ("dual_stage", "dual_stage_rdob")]

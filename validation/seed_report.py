@@ -59,7 +59,8 @@ def render_seed_report(title: str, description: str, assumptions: Sequence, dt: 
 
     page.heading("Assumptions of the reconstruction")
     page.table(["key", "report prints", "used", "reason"],
-               [[html.escape(a.key), html.escape(a.printed), html.escape(a.used), html.escape(a.reason)] for a in assumptions],
+               [[html.escape(a.key), html.escape(a.printed), html.escape(a.used), html.escape(a.reason)]
+                for a in assumptions],
                left=4)
 
     page.heading("Margins with the RDOBs in the controllers and closed-loop stability")
@@ -77,7 +78,8 @@ def render_seed_report(title: str, description: str, assumptions: Sequence, dt: 
     f = study.f_hz
     fg = study.figures
     page.heading("Figure 2: nominal and full-order models")
-    curves = {"VCM full (ZOH)": fg["fig2_models"]["vcm_full"], "VCM nominal eq. (3)-(4)": fg["fig2_models"]["vcm_nominal"]}
+    curves = {"VCM full (ZOH)": fg["fig2_models"]["vcm_full"],
+              "VCM nominal eq. (3)-(4)": fg["fig2_models"]["vcm_nominal"]}
     if "pzt_full" in fg["fig2_models"]:
         curves.update({"PZT full (ZOH, one-sample delay)": fg["fig2_models"]["pzt_full"],
                        "PZT nominal eq. (5)": fg["fig2_models"]["pzt_nominal"]})
@@ -112,8 +114,10 @@ def render_seed_report(title: str, description: str, assumptions: Sequence, dt: 
     page.figure(plots.magnitude(f, {k.replace("one_minus_zmq_alpha_", "|1 - z^-m Q|, alpha = "): v
                                     for k, v in f11.items() if k.startswith("one_minus")},
                                 "|1 - z^-m Q| (eq. (28)), N = 220, m = 1", log_x=False, x_range=(0, 1000)),
-                "Trenches at every harmonic of 120 Hz; alpha trades their width against the amplification between them.")
-    page.figure(plots.magnitude(f, {k.replace("q_alpha_", "|Q|, alpha = "): v for k, v in f11.items() if k.startswith("q_")},
+                "Trenches at every harmonic of 120 Hz; alpha trades their width against the amplification "
+                "between them.")
+    q_curves = {k.replace("q_alpha_", "|Q|, alpha = "): v for k, v in f11.items() if k.startswith("q_")}
+    page.figure(plots.magnitude(f, q_curves,
                                 "|Q| (eq. (36), corrected)", log_x=False, x_range=(0, 1000)),
                 "Q passes the harmonics and rejects between them.")
 
@@ -124,7 +128,8 @@ def render_seed_report(title: str, description: str, assumptions: Sequence, dt: 
                 "The RDOBs cut trenches at the harmonics; the VCM RDOB acts below about 1 kHz.")
     if "fig16_pzt_rdob" in fg:
         f16 = fg["fig16_pzt_rdob"]
-        page.figure(plots.magnitude(f, {"PZT loop, no RDOB": f16["pzt_without_rdob"], "PZT loop with RDOB": f16["pzt_with_rdob"]},
+        pzt_curves = {"PZT loop, no RDOB": f16["pzt_without_rdob"], "PZT loop with RDOB": f16["pzt_with_rdob"]}
+        page.figure(plots.magnitude(f, pzt_curves,
                                     "PZT-loop sensitivity (35)", log_x=False, x_range=(0, 6000)),
                     "The band-pass restricts the PZT RDOB's trenches to 720-3600 Hz.")
 
