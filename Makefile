@@ -32,8 +32,14 @@ chromium:
 	fi
 
 # ruff over everything; mypy over the files [tool.mypy] lists in pyproject.toml
+# mypy checks design/ and validation/ as dualservo.design / dualservo.validation, the
+# names they install as, through links in .mypy_tree (see [tool.mypy] in pyproject.toml).
 lint: $(STAMP)
 	$(BIN)/ruff check design validation dualservo tests benchmarks
+	mkdir -p .mypy_tree/dualservo
+	ln -sfn ../../design .mypy_tree/dualservo/design
+	ln -sfn ../../validation .mypy_tree/dualservo/validation
+	ln -sfn ../../dualservo/__init__.py .mypy_tree/dualservo/__init__.py
 	$(BIN)/mypy
 
 docs: $(STAMP)
@@ -44,4 +50,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_redesign.py
 
 clean:
-	rm -rf $(VENV) reports/*/ reports/index.html reports/plotly.min.js
+	rm -rf $(VENV) .mypy_tree reports/*/ reports/index.html reports/plotly.min.js

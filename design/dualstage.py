@@ -13,13 +13,12 @@ from typing import Literal
 
 import control
 import numpy as np
-
-from design.errors import DesignError
-from design.filters import NotchSpec, notch_bank
-from design.lqg_ltr import LtrDesign
-from design.lti import close_plant, freqresp, gain, series
-from design.margins import Margins, margin_grid, margins
-from design.rdob import DisturbanceObserver
+from dualservo.design.errors import DesignError
+from dualservo.design.filters import NotchSpec, notch_bank
+from dualservo.design.lqg_ltr import LtrDesign
+from dualservo.design.lti import close_plant, freqresp, gain, series
+from dualservo.design.margins import Margins, margin_grid, margins
+from dualservo.design.rdob import DisturbanceObserver
 
 __all__ = ["LoopController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
 

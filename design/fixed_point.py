@@ -33,10 +33,9 @@ from typing import Literal
 
 import numpy as np
 import scipy.signal as sig
+from dualservo.design.errors import FirmwareError
+from dualservo.design.margins import margin_grid
 from numpy.typing import ArrayLike
-
-from design.errors import FirmwareError
-from design.margins import margin_grid
 
 __all__ = [
     "FirmwareError",

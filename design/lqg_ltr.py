@@ -28,9 +28,8 @@ from typing import Literal
 import control
 import numpy as np
 import scipy.linalg as sla
-
-from design.errors import LtrConditionError, SolverError
-from design.lti import freqresp, series
+from dualservo.design.errors import LtrConditionError, SolverError
+from dualservo.design.lti import freqresp, series
 
 __all__ = [
     "LtrDesign",

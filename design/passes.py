@@ -21,14 +21,13 @@ from typing import Literal
 
 import control
 import numpy as np
-
-from design.convex import ConvexResult, QLimits, RdobDesignProblem, cosine_basis, evaluate_h, solve_rdob_q
-from design.dualstage import DualStageDesign
-from design.errors import DesignError, InfeasibleError, SolverError
-from design.filters import zero_phase_from_causal
-from design.lti import PeakSearch, freqresp, resolve_peaks
-from design.redesign import LoopResponses, dob_to_redesign, rdob_problem, with_numerator
-from design.refine import RefineResult, refine_numerator
+from dualservo.design.convex import ConvexResult, QLimits, RdobDesignProblem, cosine_basis, evaluate_h, solve_rdob_q
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.errors import DesignError, InfeasibleError, SolverError
+from dualservo.design.filters import zero_phase_from_causal
+from dualservo.design.lti import PeakSearch, freqresp, resolve_peaks
+from dualservo.design.redesign import LoopResponses, dob_to_redesign, rdob_problem, with_numerator
+from dualservo.design.refine import RefineResult, refine_numerator
 
 __all__ = [
     "RedesignSettings",

@@ -14,8 +14,7 @@ from typing import Literal
 import control
 import numpy as np
 import scipy.linalg as sla
-
-from design.lti import pure_delay
+from dualservo.design.lti import pure_delay
 
 __all__ = [
     "resonance_inverse",

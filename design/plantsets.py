@@ -21,9 +21,8 @@ from itertools import product
 from typing import Literal
 
 import numpy as np
-
-from design.errors import DesignError
-from design.plants import ModalPlant, Mode, PlantCase
+from dualservo.design.errors import DesignError
+from dualservo.design.plants import ModalPlant, Mode, PlantCase
 
 __all__ = ["VariationTable", "RandomSpread", "plant_cases", "random_population", "vary"]
 

@@ -21,11 +21,10 @@ from typing import Literal
 import control
 import numpy as np
 import scipy.signal as sig
-
-from design.errors import DesignError
-from design.filters import ZeroPhaseFilter
-from design.grids import comb_grid
-from design.lti import freqresp, gain, pure_delay
+from dualservo.design.errors import DesignError
+from dualservo.design.filters import ZeroPhaseFilter
+from dualservo.design.grids import comb_grid
+from dualservo.design.lti import freqresp, gain, pure_delay
 
 __all__ = [
     "RdobQ",

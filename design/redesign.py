@@ -10,15 +10,14 @@ from typing import Literal
 
 import control
 import numpy as np
-
-from design.convex import RdobDesignProblem, RobustPlants, StrokeTransfer, fir_from_coefficients
-from design.dualstage import DualStageDesign
-from design.errors import DesignError
-from design.filters import ZeroPhaseFilter
-from design.grids import midway_grid
-from design.loop import sensitivity
-from design.lti import freqresp
-from design.rdob import DisturbanceObserver
+from dualservo.design.convex import RdobDesignProblem, RobustPlants, StrokeTransfer, fir_from_coefficients
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.errors import DesignError
+from dualservo.design.filters import ZeroPhaseFilter
+from dualservo.design.grids import midway_grid
+from dualservo.design.loop import sensitivity
+from dualservo.design.lti import freqresp
+from dualservo.design.rdob import DisturbanceObserver
 
 __all__ = ["LoopResponses", "dob_to_redesign", "rdob_problem", "with_numerator"]
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from design.dualstage import DualStageDesign, LoopController
-from design.filters import (
+from dualservo.design.dualstage import DualStageDesign, LoopController
+from dualservo.design.filters import (
     NotchSpec,
     integrator,
     lag_compensator,
@@ -22,8 +22,8 @@ from design.filters import (
     zero_phase_lowpass,
     zero_phase_product,
 )
-from design.lqg_ltr import design_plant_model, lqg_ltr
-from design.plants import (
+from dualservo.design.lqg_ltr import design_plant_model, lqg_ltr
+from dualservo.design.plants import (
     ModalPlant,
     Mode,
     PlantCase,
@@ -33,7 +33,7 @@ from design.plants import (
     nominal_vcm,
     resonance_inverse,
 )
-from design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
+from dualservo.design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
 from dualservo.problem import Problem, ProblemError, RdobSpec
 
 __all__ = ["Built", "build"]

@@ -30,7 +30,7 @@ def _problems(paths: list[str]) -> list[Path]:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from dualservo.pipeline import run_problem, write_index
-    from validation.cache import RunCache
+    from dualservo.validation.cache import RunCache
 
     out = Path(args.out)
     cache = RunCache()

@@ -6,11 +6,11 @@ from __future__ import annotations
 import control
 import numpy as np
 
-from design.dualstage import LoopController
-from design.filters import notch
-from design.lti import series
-from design.rdob import DisturbanceObserver
 from dualservo.build import Built
+from dualservo.design.dualstage import LoopController
+from dualservo.design.filters import notch
+from dualservo.design.lti import series
+from dualservo.design.rdob import DisturbanceObserver
 
 __all__ = ["filters_document", "closed_loop_arrays"]
 

@@ -16,7 +16,7 @@ import textwrap
 import numpy as np
 import scipy.io
 
-from design.fixed_point import (
+from dualservo.design.fixed_point import (
     FIXED_POINT_BITS,
     FirmwareError,
     RdobBlock,

@@ -15,10 +15,10 @@ from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import ProblemError, load_problem
 from dualservo.redesign import run_redesign
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
-from validation.disturbances import generate
-from validation.quantisation import quantisation_effects, quantisation_key
-from validation.report import plotly_js_path
-from validation.study import disturbance_model
+from dualservo.validation.disturbances import generate
+from dualservo.validation.quantisation import quantisation_effects, quantisation_key
+from dualservo.validation.report import plotly_js_path
+from dualservo.validation.study import disturbance_model
 
 __all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
 
@@ -151,7 +151,7 @@ def write_index(out_dir: Path) -> None:
     import html as _html
     import json
 
-    from validation.report import Page
+    from dualservo.validation.report import Page
 
     page = Page("dualservo reports", js_src="plotly.min.js")
     rows = []

@@ -15,11 +15,12 @@ import time
 
 import numpy as np
 
-from design.convex import QLimits
-from design.dualstage import DualStageDesign
-from design.errors import InfeasibleError, SolverError
-from design.grids import harmonic_grid
-from design.passes import (
+from dualservo.build import Built
+from dualservo.design.convex import QLimits
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.errors import InfeasibleError, SolverError
+from dualservo.design.grids import harmonic_grid
+from dualservo.design.passes import (
     LimitBrokenError,
     LoopRefinement,
     LoopStep,
@@ -29,18 +30,17 @@ from design.passes import (
     redesign_data,
     refine_design,
 )
-from design.plants import discretize
-from dualservo.build import Built
+from dualservo.design.plants import discretize
 from dualservo.problem import Problem, ProblemError
 from dualservo.studies import KindResult, judge_candidates, simulated_result
-from validation.bounds import nrro_h2_limit
-from validation.cache import RunCache
-from validation.judge import baseline_ratios, bode_integral, frequency_checks, summary_rows
-from validation.redesign_report import redesign_sections
-from validation.spectral import nrro_weight, rro_harmonic_power
-from validation.stability import design_digest
-from validation.study import disturbance_model
-from validation.study_report import render_validation_report
+from dualservo.validation.bounds import nrro_h2_limit
+from dualservo.validation.cache import RunCache
+from dualservo.validation.judge import baseline_ratios, bode_integral, frequency_checks, summary_rows
+from dualservo.validation.redesign_report import redesign_sections
+from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
+from dualservo.validation.stability import design_digest
+from dualservo.validation.study import disturbance_model
+from dualservo.validation.study_report import render_validation_report
 
 __all__ = ["run_redesign", "redesign_settings", "problem_limits", "redesign_inputs"]
 

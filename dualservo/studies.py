@@ -11,22 +11,22 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from design.dualstage import DualStageDesign
 from dualservo.build import Built, build
+from dualservo.design.dualstage import DualStageDesign
 from dualservo.problem import ProblemError, as_written_problem
 from dualservo.progress import steps
-from validation.cache import RunCache
-from validation.judge import (
+from dualservo.validation.cache import RunCache
+from dualservo.validation.judge import (
     LoopMargins,
     candidate_constraints,
     candidate_margins,
     candidate_record,
     summary_rows,
 )
-from validation.seed_report import render_seed_report
-from validation.seed_study import AsWritten, seed_study
-from validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep_record
-from validation.study_report import render_validation_report
+from dualservo.validation.seed_report import render_seed_report
+from dualservo.validation.seed_study import AsWritten, seed_study
+from dualservo.validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep_record
+from dualservo.validation.study_report import render_validation_report
 
 __all__ = ["KindResult", "Judged", "judge_candidates", "run_study", "run_seed_reproduction"]
 

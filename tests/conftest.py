@@ -4,8 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from design.plants import ModalPlant, Mode
+from dualservo.design.plants import ModalPlant, Mode
 
 ROOT = Path(__file__).resolve().parents[1]
 

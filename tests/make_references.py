@@ -15,9 +15,10 @@ import tempfile
 from datetime import date
 from pathlib import Path
 
+from dualservo.validation.cache import RunCache
+
 from dualservo.pipeline import run_problem
 from tests.regression_config import REFERENCE_DIR, REVOLUTIONS, ROOT, problem_paths, reduced_problem, summarise
-from validation.cache import RunCache
 
 
 def main() -> None:

@@ -2,9 +2,10 @@
 
 import copy
 
+from dualservo.validation.cache import RunCache
+from dualservo.validation.quantisation import quantisation_key
+
 from dualservo.export import filters_document
-from validation.cache import RunCache
-from validation.quantisation import quantisation_key
 
 
 def test_values_are_copied_in_and_out():

@@ -8,14 +8,13 @@ from pathlib import Path
 import control
 import numpy as np
 import pytest
-
-from design.grids import variance_grid
-from design.lti import freqresp
-from design.plants import discretize
-from validation.disturbances import DisturbanceModel, generate
-from validation.engine import simulate
-from validation.metrics import case_metrics, metrics_from_series
-from validation.spectral import nrro_variance
+from dualservo.design.grids import variance_grid
+from dualservo.design.lti import freqresp
+from dualservo.design.plants import discretize
+from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.engine import simulate
+from dualservo.validation.metrics import case_metrics, metrics_from_series
+from dualservo.validation.spectral import nrro_variance
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +66,7 @@ def test_nrpe_spectral_agrees_with_time_domain(built):
 
 
 def test_unstable_case_is_reported_not_simulated(built):
-    from validation.study import evaluate_candidate
+    from dualservo.validation.study import evaluate_candidate
 
     d = built.candidates["dual_stage_rdob"]
     dist = generate(DisturbanceModel(seed=1), built.dt, 220 * 6)

@@ -4,10 +4,10 @@ joblib executor gives; bad executor addresses are bad input."""
 from __future__ import annotations
 
 import pytest
+from dualservo.validation.stability import stability_sweep
 
 from dualservo.cli import main
 from dualservo.executor import ExecutorError, executor, parse_executor
-from validation.stability import stability_sweep
 
 
 def test_parse_executor():

@@ -3,8 +3,7 @@ the band-pass (38) and the printed bp_sim coefficients."""
 
 import numpy as np
 import pytest
-
-from design.filters import (
+from dualservo.design.filters import (
     NotchSpec,
     butterworth_bandpass,
     integrator,
@@ -14,8 +13,8 @@ from design.filters import (
     zero_phase_lowpass,
     zero_phase_product,
 )
-from design.lti import freqresp
-from validation import seed_reference as ref
+from dualservo.design.lti import freqresp
+from dualservo.validation import seed_reference as ref
 
 from .conftest import DT
 

@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 import scipy.io
 import scipy.signal as sig
-
-from design.fixed_point import (
+from dualservo.design.fixed_point import (
     FIXED_POINT_BITS,
     FirmwareError,
     RdobBlock,
@@ -24,9 +23,10 @@ from design.fixed_point import (
     fixed_point,
     unstable_sections,
 )
+from dualservo.validation.quantisation import _Quantised, quantisation_effects
+
 from dualservo.export import filters_document
 from dualservo.firmware import c_header, mat_bytes, matlab_name
-from validation.quantisation import _Quantised, quantisation_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 CAND = "dual_stage_rdob"
@@ -320,7 +320,7 @@ def test_rdob_with_its_own_numerator_is_exported_by_structure(built, n0):
     # the convex redesign's Q: h other than q, with a smaller or a larger advance than q's 24
     from dataclasses import replace
 
-    from design.filters import zero_phase_lowpass
+    from dualservo.design.filters import zero_phase_lowpass
 
     d = built.candidates[CAND]
     dob = replace(d.vcm_dob, q_filter=replace(d.vcm_dob.q_filter, h=zero_phase_lowpass(n0)))

@@ -4,10 +4,9 @@ Theorem 1 and its conditions, python-control's predictor gain."""
 import control
 import numpy as np
 import pytest
-
-from design.errors import LtrConditionError
-from design.filters import integrator, lag_compensator
-from design.lqg_ltr import (
+from dualservo.design.errors import LtrConditionError
+from dualservo.design.filters import integrator, lag_compensator
+from dualservo.design.lqg_ltr import (
     cheap_control_gain,
     check_ltr_conditions,
     design_plant_model,
@@ -15,8 +14,8 @@ from design.lqg_ltr import (
     lqg_controller,
     lqg_ltr,
 )
-from design.lti import freqresp, series
-from design.plants import nominal_pzt, nominal_vcm
+from dualservo.design.lti import freqresp, series
+from dualservo.design.plants import nominal_pzt, nominal_vcm
 
 from .conftest import DT, KV, KY
 

@@ -4,9 +4,8 @@ it is reliable, and a resonant loop where its polynomial method is not."""
 import control
 import numpy as np
 import pytest
-
-from design.lti import freqresp
-from design.margins import margins
+from dualservo.design.lti import freqresp
+from dualservo.design.margins import margins
 
 from .conftest import DT
 

@@ -4,9 +4,16 @@ benchmark's Ver.2 plant set."""
 import numpy as np
 import pytest
 import scipy.signal as sig
-
-from design.lti import freqresp
-from design.plants import ModalPlant, Mode, benchmark_v2_cases, discretize, nominal_pzt, nominal_vcm, rpm_sample_time
+from dualservo.design.lti import freqresp
+from dualservo.design.plants import (
+    ModalPlant,
+    Mode,
+    benchmark_v2_cases,
+    discretize,
+    nominal_pzt,
+    nominal_vcm,
+    rpm_sample_time,
+)
 
 from .conftest import DT, KV, KY
 

@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-
-from validation import plots
-from validation.reproduction import sensitivity_grid
+from dualservo.validation import plots
+from dualservo.validation.reproduction import sensitivity_grid
 
 from .conftest import DT
 

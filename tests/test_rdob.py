@@ -4,12 +4,11 @@ Chen & Tomizuka's amplification bound, the DOB response (27) and sensitivity (30
 import control
 import numpy as np
 import pytest
-
-from design.errors import DesignError
-from design.filters import zero_phase_lowpass
-from design.lti import freqresp, series
-from design.plants import nominal_pzt, nominal_vcm
-from design.rdob import (
+from dualservo.design.errors import DesignError
+from dualservo.design.filters import zero_phase_lowpass
+from dualservo.design.lti import freqresp, series
+from dualservo.design.plants import nominal_pzt, nominal_vcm
+from dualservo.design.rdob import (
     DisturbanceObserver,
     dob_output_response,
     dob_sensitivity,

@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dualservo.design.convex import QLimits, cosine_basis, evaluate, evaluate_h, solve_rdob_q
+from dualservo.design.errors import InfeasibleError
+from dualservo.design.passes import convex_redesign, loop_problem
+from dualservo.design.plants import discretize
+from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 
-from design.convex import QLimits, cosine_basis, evaluate, evaluate_h, solve_rdob_q
-from design.errors import InfeasibleError
-from design.passes import convex_redesign, loop_problem
-from design.plants import discretize
 from dualservo.build import build
 from dualservo.problem import ProblemError, parse_problem, read_problem_data
 from dualservo.redesign import redesign_inputs, redesign_settings
-from validation.disturbances import DisturbanceModel, generate
-from validation.spectral import nrro_weight, rro_harmonic_power
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,7 +133,7 @@ def test_infeasible_limits_name_the_constraint(small):
 
 
 def test_refinement_never_ends_worse_than_its_start(small, small_problem):
-    from design.refine import refine_numerator
+    from dualservo.design.refine import refine_numerator
 
     b = small[0]
     pb = small_problem
@@ -158,8 +158,8 @@ def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     # delay, gives about 6.6 %TP" (modal numerators k_g, as the benchmark writes them).
     from dataclasses import replace
 
-    from design.h2 import lqg_closed_loop_variance
-    from validation.bounds import benchmark_generalized_plant, nrro_h2_limit
+    from dualservo.design.h2 import lqg_closed_loop_variance
+    from dualservo.validation.bounds import benchmark_generalized_plant, nrro_h2_limit
 
     path = ROOT / "problems" / "seed_cases.toml"
     data = read_problem_data(path)

@@ -20,9 +20,8 @@ import control
 import numpy as np
 import scipy.linalg as sla
 import scipy.signal as sig
-
-from design.h2 import GeneralizedPlant, H2Limit, h2_limit
-from validation.disturbances import DisturbanceModel
+from dualservo.design.h2 import GeneralizedPlant, H2Limit, h2_limit
+from dualservo.validation.disturbances import DisturbanceModel
 
 __all__ = ["benchmark_generalized_plant", "nrro_h2_limit"]
 

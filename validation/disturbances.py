@@ -60,7 +60,7 @@ NSS_RRO_AMPLITUDES = (0.15, 0.03, 0.006)
 
 def nss_rro_sequence() -> np.ndarray:
     """The benchmark's 220-sample RRO sequence [track] (shipped with the package)."""
-    text = resources.files("validation").joinpath("data/nss_rro_sequence.txt").read_text()
+    text = resources.files("dualservo.validation").joinpath("data/nss_rro_sequence.txt").read_text()
     return np.array([float(line) for line in text.splitlines() if line.strip() and not line.startswith("#")])
 
 

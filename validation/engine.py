@@ -13,12 +13,11 @@ from dataclasses import dataclass, replace
 
 import control
 import numpy as np
-
-from design.dualstage import DualStageDesign
-from design.plants import ModalPlant, PlantCase, discretize
-from design.rdob import DisturbanceObserver
-from validation._kernels import simulate_chunks
-from validation.disturbances import Disturbances
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.plants import ModalPlant, PlantCase, discretize
+from dualservo.design.rdob import DisturbanceObserver
+from dualservo.validation._kernels import simulate_chunks
+from dualservo.validation.disturbances import Disturbances
 
 __all__ = ["SimulationResult", "simulate", "skip_samples"]
 

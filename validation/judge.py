@@ -11,17 +11,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from design.dualstage import DualStageDesign
-from design.grids import midway_grid, variance_grid
-from design.lti import db
-from design.margins import Margins
-from design.passes import RedesignData, RedesignSettings, loop_problem, plant_set, resolved_peak
-from design.plants import ModalPlant, discretize
-from validation.cache import RunCache
-from validation.metrics import METRIC_KEYS, PesMetrics
-from validation.stability import design_digest
-from validation.study import CandidateEvaluation
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.grids import midway_grid, variance_grid
+from dualservo.design.lti import db
+from dualservo.design.margins import Margins
+from dualservo.design.passes import RedesignData, RedesignSettings, loop_problem, plant_set, resolved_peak
+from dualservo.design.plants import ModalPlant, discretize
+from dualservo.validation.cache import RunCache
+from dualservo.validation.metrics import METRIC_KEYS, PesMetrics
+from dualservo.validation.stability import design_digest
+from dualservo.validation.study import CandidateEvaluation
 
 __all__ = [
     "LoopMargins",

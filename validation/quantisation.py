@@ -16,9 +16,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-
-from design.dualstage import DualStageDesign
-from design.fixed_point import (
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.fixed_point import (
     FIXED_POINT_BITS,
     Format,
     RdobBlock,
@@ -31,13 +30,13 @@ from design.fixed_point import (
     ss_response,
     unstable_sections,
 )
-from design.grids import sensitivity_grid
-from design.loop import sensitivity
-from design.lti import db, freqresp
-from design.margins import margins
-from design.plants import ModalPlant, PlantCase, discretize
-from design.rdob import DisturbanceObserver, equivalent_controller_response
-from validation.stability import design_digest
+from dualservo.design.grids import sensitivity_grid
+from dualservo.design.loop import sensitivity
+from dualservo.design.lti import db, freqresp
+from dualservo.design.margins import margins
+from dualservo.design.plants import ModalPlant, PlantCase, discretize
+from dualservo.design.rdob import DisturbanceObserver, equivalent_controller_response
+from dualservo.validation.stability import design_digest
 
 __all__ = ["quantisation_effects", "quantisation_key"]
 

@@ -7,15 +7,14 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-
-from design.dualstage import DualStageDesign
-from design.grids import midway_grid
-from design.h2 import H2Limit
-from design.lti import db
-from design.passes import RedesignData, RedesignSettings
-from design.redesign import dob_to_redesign
-from validation import plots
-from validation.report import Page
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.grids import midway_grid
+from dualservo.design.h2 import H2Limit
+from dualservo.design.lti import db
+from dualservo.design.passes import RedesignData, RedesignSettings
+from dualservo.design.redesign import dob_to_redesign
+from dualservo.validation import plots
+from dualservo.validation.report import Page
 
 __all__ = ["redesign_sections"]
 

@@ -6,16 +6,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from design.dualstage import DualStageDesign
-from design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
-from design.grids import midway_grid
-from design.loop import decoupled_sensitivity, sensitivity
-from design.lti import freqresp, series
-from design.margins import Margins
-from design.plants import ModalPlant, discretize
-from design.rdob import rdob_q_filter
-from validation import seed_reference as ref
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
+from dualservo.design.grids import midway_grid
+from dualservo.design.loop import decoupled_sensitivity, sensitivity
+from dualservo.design.lti import freqresp, series
+from dualservo.design.margins import Margins
+from dualservo.design.plants import ModalPlant, discretize
+from dualservo.design.rdob import rdob_q_filter
+from dualservo.validation import seed_reference as ref
 
 __all__ = ["SeedCheck", "seed_checks", "table2_margins", "figure_data"]
 

@@ -7,11 +7,10 @@ import html
 from collections.abc import Sequence
 
 import numpy as np
-
-from validation import plots
-from validation import seed_reference as ref
-from validation.report import Page
-from validation.seed_study import SeedStudy
+from dualservo.validation import plots
+from dualservo.validation import seed_reference as ref
+from dualservo.validation.report import Page
+from dualservo.validation.seed_study import SeedStudy
 
 __all__ = ["render_seed_report"]
 

@@ -7,14 +7,13 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
-
-from design.dualstage import DualStageDesign, LoopController
-from design.grids import sensitivity_grid
-from design.plants import ModalPlant, PlantCase
-from validation.cache import RunCache
-from validation.judge import LoopMargins, candidate_margins
-from validation.reproduction import SeedCheck, figure_data, seed_checks, table2_margins
-from validation.stability import CaseStability, case_stability, stability_sweep
+from dualservo.design.dualstage import DualStageDesign, LoopController
+from dualservo.design.grids import sensitivity_grid
+from dualservo.design.plants import ModalPlant, PlantCase
+from dualservo.validation.cache import RunCache
+from dualservo.validation.judge import LoopMargins, candidate_margins
+from dualservo.validation.reproduction import SeedCheck, figure_data, seed_checks, table2_margins
+from dualservo.validation.stability import CaseStability, case_stability, stability_sweep
 
 __all__ = ["AsWritten", "SeedStudy", "seed_study"]
 

@@ -8,16 +8,15 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.plants import PlantCase, discretize
+from dualservo.validation.cache import RunCache
+from dualservo.validation.disturbances import NSS_FLUTTER, DisturbanceModel, Disturbances, FlutterMode, generate
+from dualservo.validation.engine import SimulationResult, simulate
+from dualservo.validation.metrics import PesMetrics, case_metrics, worst_case
+from dualservo.validation.stability import CaseStability, stability_sweep
 from joblib import Parallel, delayed
 from threadpoolctl import threadpool_limits
-
-from design.dualstage import DualStageDesign
-from design.plants import PlantCase, discretize
-from validation.cache import RunCache
-from validation.disturbances import NSS_FLUTTER, DisturbanceModel, Disturbances, FlutterMode, generate
-from validation.engine import SimulationResult, simulate
-from validation.metrics import PesMetrics, case_metrics, worst_case
-from validation.stability import CaseStability, stability_sweep
 
 __all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep",
            "seed_sweep_record"]

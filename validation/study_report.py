@@ -7,11 +7,10 @@ import html
 from collections.abc import Callable, Sequence
 
 import numpy as np
-
-from validation import plots
-from validation.metrics import METRIC_KEYS
-from validation.report import Page
-from validation.study import CandidateEvaluation
+from dualservo.validation import plots
+from dualservo.validation.metrics import METRIC_KEYS
+from dualservo.validation.report import Page
+from dualservo.validation.study import CandidateEvaluation
 
 __all__ = ["render_validation_report", "claims", "FIGURE_PAIRS"]
 
