@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import control
 import numpy as np
 from dualservo.design.plants import discretize
-from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.disturbances import generate
 from dualservo.validation.engine import simulate
 
 from dualservo.build import build
@@ -28,8 +29,9 @@ def main() -> None:
     b = build(problem)
     d = b.candidates["dual_stage_rdob"]
     cases = list(b.cases)
-    dist = generate(DisturbanceModel(seed=1), b.dt, 220 * 1000)
-    simulate(d, cases[:2], generate(DisturbanceModel(seed=1), b.dt, 2200), period=220)  # compile
+    model = replace(b.disturbances, seed=1)
+    dist = generate(model, b.dt, 220 * 1000)
+    simulate(d, cases[:2], generate(model, b.dt, 2200), period=220)  # compile
     n_samples = len(cases) * dist.n
     times = []
     for _ in range(REPEATS):  # a shared VM's timings vary by 10 %: all repeats printed, the median used

@@ -34,7 +34,9 @@ from dualservo.design.plants import (
     resonance_inverse,
 )
 from dualservo.design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
+from dualservo.drive_disturbances import problem_disturbances
 from dualservo.problem import Problem, ProblemError, RdobSpec
+from dualservo.validation.disturbances import DisturbanceModel
 
 __all__ = ["Built", "build"]
 
@@ -46,7 +48,8 @@ class Built:
     ``vcm_plant``, ``pzt_plant`` are the full-order models the candidates are judged on
     and ``vcm_zoh``, ``pzt_zoh`` their exact ZOH discretisations at ``dt``
     (:func:`design.plants.discretize`); ``vcm_nominal``, ``pzt_nominal`` the design
-    models of eq. (3)-(5).
+    models of eq. (3)-(5). ``disturbances``: what a run simulates, the drive's
+    ``[disturbances]`` with the ``[validation]`` choices (None without ``[validation]``).
     """
 
     problem: Problem
@@ -63,6 +66,7 @@ class Built:
     pzt_dob: DisturbanceObserver | None
     candidates: dict[str, DualStageDesign]
     cases: tuple[PlantCase, ...]
+    disturbances: DisturbanceModel | None = None
 
     @property
     def baseline_name(self) -> str:
@@ -142,7 +146,9 @@ def build(problem: Problem, path: str = "<problem>") -> Built:
     ProblemError
         For data on which a design step fails (the LTR conditions, an unstable
         nominal inverse, a Q filter that cannot borrow enough delay, a value that
-        overflows a plant or filter), keyed to the problem section that caused it.
+        overflows a plant or filter), keyed to the problem section that caused it;
+        and for ``[disturbances]`` that do not fit the drive (a sequence file missing
+        or of the wrong length, an unstable or improper filter, a bad PSD table).
     """
     try:
         return _build(problem)
@@ -224,7 +230,8 @@ def _build(problem: Problem) -> Built:
     ps = problem.plant_set
     with _section("plant_set"):
         cases = tuple(benchmark_v2_cases(vcm_plant, pzt_plant, loop_gains=ps.loop_gains, variations=ps.variations))
+    disturbances = problem_disturbances(problem)
     return Built(
         problem, dt, vcm_plant, pzt_plant, vcm_zoh, pzt_zoh, vcm_nominal, pzt_nominal, vcm_controller,
-        pzt_controller, vcm_dob, pzt_dob, candidates, cases,
+        pzt_controller, vcm_dob, pzt_dob, candidates, cases, disturbances,
     )

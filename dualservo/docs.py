@@ -31,8 +31,10 @@ loaded: an unknown key, a wrong type (no implicit conversion: `1` is not a float
 `extends = "other.toml"` (a path relative to the file) starts from another problem:
 tables are merged key by key with this file's, `[[assumptions]]` by their `key`, any
 other value (arrays included) is replaced by this file's. Keys that give one quantity
-in two forms (`input_delay_s` or `input_delay_samples`) are exclusive: a file gives at
-most one, and the one it gives replaces the base's in either form.
+in two forms (`input_delay_s` or `input_delay_samples`; the `_nm` and `_track` keys of
+`[disturbances]`) are exclusive: a file gives at most one, and the one it gives replaces
+the base's in either form. A file name in a problem file is relative to the file that
+gives it.
 
 Units are in the key's name (`_hz`, `_s`, `_track`, `_pct`, ...) or in brackets in its
 description; `[-]` is dimensionless. A key without a default is required when its

@@ -18,7 +18,6 @@ from dualservo.studies import KindResult, run_seed_reproduction, run_study
 from dualservo.validation.disturbances import generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
 from dualservo.validation.report import plotly_js_path
-from dualservo.validation.study import disturbance_model
 
 __all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
 
@@ -69,10 +68,10 @@ def check_problem(path: str | Path) -> Built:
         fails on the ``[validation]`` values is keyed ``validation``.
     """
     built = build(load_problem(path), str(path))
-    spec, period = built.problem.validation, built.problem.timing.sectors
-    if spec is not None:
+    period = built.problem.timing.sectors
+    if built.disturbances is not None:
         try:
-            generate(disturbance_model(spec), built.dt, 2 * period, period=period)
+            generate(built.disturbances, built.dt, 2 * period, period=period)
         except (ValueError, ArithmeticError) as exc:
             raise ProblemError(str(path), [("validation", f"the disturbances cannot be generated: {exc}")]) from None
     return built

@@ -18,6 +18,9 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from dualservo.disturbance_spec import ALTERNATIVES as _DISTURBANCE_ALTERNATIVES
+from dualservo.disturbance_spec import DisturbancesSpec, resolve_paths
+
 __all__ = [
     "ProblemError",
     "Problem",
@@ -277,12 +280,11 @@ class ValidationSpec(_Strict):
         description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the "
         "headline metrics stay those of `seed`",
     )
-    sources: list[Literal["sensor_noise", "force", "flutter", "rro"]] = Field(
-        ["sensor_noise", "force", "flutter", "rro"], description="disturbance sources switched on"
+    sources: list[Literal["sensor_noise", "force", "flutter", "rro", "windage"]] = Field(
+        ["sensor_noise", "force", "flutter", "rro", "windage"],
+        description="disturbance sources of [disturbances] switched on",
     )
-    sensor_noise_sigma_track: NonNegFloat = Field(0.015, description="sensor noise sigma [track]")
-    force_sigma_A: NonNegFloat = Field(1.0e-4, description="force disturbance sigma at the input rate [A]")
-    flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the nine flutter amplitudes [-]")
+    flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the flutter amplitudes of [disturbances] [-]")
     rro_scale: NonNegFloat = Field(1.0, description="multiplier on the RRO sinusoids and sequence [-]")
     stroke_limit_track: PositiveFloat = Field(0.197, description="PZT stroke limit (50 nm at 254 nm pitch) [track]")
     saturate: bool = Field(True, description="saturate the PZT drive at the stroke limit")
@@ -392,6 +394,9 @@ class Problem(_Strict):
     design: DesignSpec = Field(default_factory=DesignSpec)
     candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(
         description="at least one, exactly one baseline"
+    )
+    disturbances: DisturbancesSpec | None = Field(
+        None, description="the drive's disturbances; absent: the NSS benchmark's, problems/drives/nss_disturbances.toml"
     )
     validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
     redesign: RedesignSpec | None = Field(None, description="the convex redesign (kind redesign)")
@@ -523,7 +528,7 @@ def parse_problem(data: dict, path: str = "<problem>") -> Problem:
 
 # Keys that give one quantity in alternative forms: a file giving one replaces the
 # base's value in any form.
-_ALTERNATIVES = (frozenset({"input_delay_s", "input_delay_samples"}),)
+_ALTERNATIVES = (frozenset({"input_delay_s", "input_delay_samples"}),) + _DISTURBANCE_ALTERNATIVES
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -560,6 +565,7 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(str(path), [("(file)", f"malformed TOML: {exc}")]) from None
+    resolve_paths(data, path.parent)  # file names relative to the file that gives them
     base = data.pop("extends", None)
     if base is None:
         return data

@@ -39,7 +39,6 @@ from dualservo.validation.judge import baseline_ratios, bode_integral, frequency
 from dualservo.validation.redesign_report import redesign_sections
 from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 from dualservo.validation.stability import design_digest
-from dualservo.validation.study import disturbance_model
 from dualservo.validation.study_report import render_validation_report
 
 __all__ = ["run_redesign", "redesign_settings", "problem_limits", "redesign_inputs"]
@@ -67,7 +66,7 @@ def redesign_inputs(built: Built) -> RedesignData:
     """Grid, plant set, NRRO weights, RRO power and limits of ``built``'s redesign."""
     p, r = built.problem, built.problem.redesign
     dt, N = built.dt, p.timing.sectors
-    model = disturbance_model(p.validation)
+    model = built.disturbances
     k, power = rro_harmonic_power(model, N)
     stated = {c.name: c.limit for c in p.constraints}
     return redesign_data(
@@ -109,7 +108,7 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     data = redesign_inputs(built)
     base_name = built.baseline_name
     base = built.candidates[base_name]
-    h2 = nrro_h2_limit(data.pv, data.pm if base.dual_stage else None, disturbance_model(p.validation))
+    h2 = nrro_h2_limit(data.pv, data.pm if base.dual_stage else None, built.disturbances)
     names = {src: next((c.name for c in p.candidates if c.source == src), src) for src in ("convex", "refined")}
     try:
         convex, steps = convex_redesign(data, settings, base, names["convex"])
@@ -145,7 +144,8 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         cand["bode_integral"] = bode[cand["name"]]
     record = {
         "h2_limit": {"nrpe_3sigma_pct": h2.three_sigma_pct, "rho": h2.rho,
-                     "plant": "dual stage" if base.dual_stage else "VCM alone"},
+                     "plant": "dual stage" if base.dual_stage else "VCM alone",
+                     "exact": h2.exact, "left_out": list(h2.left_out), "note": h2.note},
         "convex": [_step_record(s) for s in steps],
         "refined": [_refine_record(x) for x in refinements],
         "grid_points": int(data.f.size),

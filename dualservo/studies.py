@@ -64,7 +64,7 @@ def judge_candidates(built: Built, designs: dict[str, DualStageDesign], timings:
     t = time.perf_counter()
     margins = candidate_margins(designs, built.vcm_plant, built.pzt_plant, built.dt, cache)
     timings["margins"] = time.perf_counter() - t
-    dist = make_disturbances(spec, built.dt, p.timing.sectors)
+    dist = make_disturbances(built.disturbances, spec.revolutions, built.dt, p.timing.sectors)
     evals: dict[str, CandidateEvaluation] = {}
     t = time.perf_counter()
     for c in steps(p.candidates, "validation (candidates x plants)", enabled=progress):
@@ -93,7 +93,7 @@ def simulated_result(built: Built, designs: dict[str, DualStageDesign], judged: 
         t = time.perf_counter()
         result["seed_sweep"] = {
             name: seed_sweep_record(ev, designs[name], built.cases, spec, built.dt, built.problem.timing.sectors,
-                                    jobs=jobs) for name, ev in judged.evals.items()}
+                                    disturbances=built.disturbances, jobs=jobs) for name, ev in judged.evals.items()}
         timings["seed_sweep"] = time.perf_counter() - t
     return result
 

@@ -1,4 +1,5 @@
-"""Shared fixtures: the seed's sample time and models, and the built seed design."""
+"""Shared fixtures: the seed's sample time and models, the built seed design and the NSS
+benchmark's disturbances."""
 
 from pathlib import Path
 
@@ -38,3 +39,12 @@ def built():
     from dualservo.problem import load_problem
 
     return build(load_problem(ROOT / "problems" / "seed_reproduction.toml"))
+
+
+@pytest.fixture(scope="session")
+def nss():
+    """The NSS benchmark's disturbances (problems/drives/nss_disturbances.toml) at its 220
+    sectors and sample time, every source on, seed 1."""
+    from dualservo.drive_disturbances import drive_disturbances, nss_disturbances_spec
+
+    return drive_disturbances(nss_disturbances_spec(), sectors=220, dt=60 / 7200 / 220, track_pitch_nm=254.0)

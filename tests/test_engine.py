@@ -11,7 +11,7 @@ import pytest
 from dualservo.design.grids import variance_grid
 from dualservo.design.lti import freqresp
 from dualservo.design.plants import discretize
-from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.disturbances import generate
 from dualservo.validation.engine import simulate
 from dualservo.validation.metrics import case_metrics, metrics_from_series
 from dualservo.validation.spectral import nrro_variance
@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("name", ["dual_stage_rdob"])
-def test_engine_matches_forced_response(built, name):
+def test_engine_matches_forced_response(built, nss, name):
     d = built.candidates[name]
     case = built.cases[0]
-    dist = generate(DisturbanceModel(seed=7), built.dt, 220 * 6)
+    dist = generate(replace(nss, seed=7), built.dt, 220 * 6)
     sim = simulate(d, [case], dist, period=220, saturate=False)
     n = sim.recorded["pes"].shape[1]
     cl = d.closed_loop(discretize(case.vcm, built.dt), discretize(case.pzt, built.dt))
@@ -35,9 +35,9 @@ def test_engine_matches_forced_response(built, name):
         assert err < 1e-9, f"{key}: engine differs from forced_response by {err:.2e} (relative)"
 
 
-def test_streaming_metrics_match_recorded_series(built):
+def test_streaming_metrics_match_recorded_series(built, nss):
     d = built.candidates["dual_stage_rdob"]
-    dist = generate(DisturbanceModel(seed=3), built.dt, 220 * 30)
+    dist = generate(replace(nss, seed=3), built.dt, 220 * 30)
     sim = simulate(d, [built.cases[0]], dist, period=220, saturate=False)
     m = case_metrics(sim)[0]
     k0 = 264
@@ -50,10 +50,10 @@ def test_streaming_metrics_match_recorded_series(built):
         assert getattr(m, k) == pytest.approx(getattr(r, k), rel=1e-9), k
 
 
-def test_nrpe_spectral_agrees_with_time_domain(built):
+def test_nrpe_spectral_agrees_with_time_domain(built, nss):
     d = built.candidates["dual_stage_rdob"]
     case = built.cases[0]
-    model = DisturbanceModel(sources=("sensor_noise", "force", "flutter"), seed=11)
+    model = replace(nss, sources=("sensor_noise", "force", "flutter"), seed=11)
     dist = generate(model, built.dt, 220 * 400)
     sim = simulate(d, [case], dist, period=220, saturate=False)
     nrpe_time = case_metrics(sim)[0].nrpe_3sigma_pct
@@ -65,11 +65,11 @@ def test_nrpe_spectral_agrees_with_time_domain(built):
     assert nrpe_spec == pytest.approx(nrpe_time, rel=0.05), f"spectral {nrpe_spec:.3f} vs time {nrpe_time:.3f} %TP"
 
 
-def test_unstable_case_is_reported_not_simulated(built):
+def test_unstable_case_is_reported_not_simulated(built, nss):
     from dualservo.validation.study import evaluate_candidate
 
     d = built.candidates["dual_stage_rdob"]
-    dist = generate(DisturbanceModel(seed=1), built.dt, 220 * 6)
+    dist = generate(nss, built.dt, 220 * 6)
     wild = replace(built.cases[0], label="wild", vcm=replace(built.cases[0].vcm, loop_gain=50.0))
     ev = evaluate_candidate("x", d, (built.cases[0], wild), dist, period=220, stroke_limit_track=0.197, saturate=True)
     assert ev.unstable_cases == ["wild"]
@@ -118,14 +118,14 @@ def test_closed_loop_matches_interconnect(built):
         assert err < 1e-9, f"{name}: close_plant differs from interconnect by {err:.2e} (relative)"
 
 
-def test_lane_padding_leaves_each_case_alone(built):
+def test_lane_padding_leaves_each_case_alone(built, nss):
     """Chunks are padded with copies of the last case to whole vector lanes; every real
     case comes out as it does when simulated on its own."""
     d = built.candidates["dual_stage_rdob"]
     c0 = built.cases[0]
     cases = [replace(c0, label=f"gain {g}", vcm=replace(c0.vcm, loop_gain=g), pzt=replace(c0.pzt, loop_gain=g))
              for g in (1.0, 1.05, 0.95, 1.1, 0.9)]
-    dist = generate(DisturbanceModel(seed=5), built.dt, 220 * 4)
+    dist = generate(replace(nss, seed=5), built.dt, 220 * 4)
     together = simulate(d, cases, dist, period=220, chunks=2, record=0)
     assert together.stats.shape[1] == len(cases) and together.labels == tuple(c.label for c in cases)
     for i, case in enumerate(cases):

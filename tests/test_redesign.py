@@ -4,6 +4,7 @@ the bundled problems."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from dualservo.design.convex import QLimits, cosine_basis, evaluate, evaluate_h,
 from dualservo.design.errors import InfeasibleError
 from dualservo.design.passes import convex_redesign, loop_problem
 from dualservo.design.plants import discretize
-from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.disturbances import generate
 from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 
 from dualservo.build import build
@@ -50,9 +51,9 @@ def small_problem(small):
     return loop_problem(data, settings, b.candidates[b.baseline_name], "vcm")
 
 
-def test_rro_power_matches_the_generated_sequence():
+def test_rro_power_matches_the_generated_sequence(nss):
     # Expected power per harmonic vs the mean revolution of the generated RRO.
-    model = DisturbanceModel(sources=("rro",), seed=3)
+    model = replace(nss, sources=("rro",), seed=3)
     k, p = rro_harmonic_power(model, 220)
     x = generate(model, 3.7879e-5, 220 * 50).rro_track
     # Time-domain variance of the RRO over whole revolutions minus its mean (DC has no weight in S).
@@ -62,11 +63,11 @@ def test_rro_power_matches_the_generated_sequence():
     assert var == pytest.approx(p.sum() + nyq, rel=0.02)
 
 
-def test_nrro_weight_integrates_white_noise_exactly():
+def test_nrro_weight_integrates_white_noise_exactly(nss):
     # sum of weights with Phi = sigma^2 and |S| = 1 is the noise variance itself.
     dt = 3.7879e-5
     f = np.linspace(0, 0.5 / dt, 4001)
-    model = DisturbanceModel(sources=("sensor_noise",))
+    model = replace(nss, sources=("sensor_noise",))
     w = nrro_weight(f, np.zeros(f.size), model, dt)
     assert w.sum() == pytest.approx(0.015**2, rel=1e-9)
 
@@ -123,8 +124,6 @@ def test_second_solver_reaches_the_same_optimum(small_problem):
 
 def test_infeasible_limits_name_the_constraint(small):
     b, data, settings = small
-    from dataclasses import replace
-
     bad = replace(data, limits=replace(data.limits, peak_sensitivity_db=-20.0))
     with pytest.raises(InfeasibleError) as exc:
         convex_redesign(bad, settings, b.candidates[b.baseline_name], "c")
@@ -156,8 +155,6 @@ def test_refinement_never_ends_worse_than_its_start(small, small_problem):
 def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     # Issue 4: "an independent computation for the report's VCM alone, without input
     # delay, gives about 6.6 %TP" (modal numerators k_g, as the benchmark writes them).
-    from dataclasses import replace
-
     from dualservo.design.h2 import lqg_closed_loop_variance
     from dualservo.validation.bounds import benchmark_generalized_plant, nrro_h2_limit
 
@@ -166,10 +163,10 @@ def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     b = build(parse_problem(data, str(path)), str(path))
     v0 = replace(b.vcm_plant, input_delay_s=0.0, mode_numerator="k_g")
     pv = discretize(v0, b.dt)
-    lim = nrro_h2_limit(pv, None, DisturbanceModel())
+    lim = nrro_h2_limit(pv, None, b.disturbances)
     assert lim.three_sigma_pct == pytest.approx(6.6, abs=0.1)
     # The limit is a lower envelope: a dearer controller does worse.
-    gp = benchmark_generalized_plant(pv, None, DisturbanceModel())
+    gp = benchmark_generalized_plant(pv, None, b.disturbances)
     assert lqg_closed_loop_variance(gp, lim.rho * 1e4) >= lim.variance
 
 

@@ -9,18 +9,18 @@ from collections.abc import Callable
 import numpy as np
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.grids import midway_grid
-from dualservo.design.h2 import H2Limit
 from dualservo.design.lti import db
 from dualservo.design.passes import RedesignData, RedesignSettings
 from dualservo.design.redesign import dob_to_redesign
 from dualservo.validation import plots
+from dualservo.validation.bounds import NrroH2Limit
 from dualservo.validation.report import Page
 
 __all__ = ["redesign_sections"]
 
 
 def redesign_sections(data: RedesignData, settings: RedesignSettings, designs: dict[str, DualStageDesign],
-                      baseline: str, bode: dict, h2: H2Limit, record: dict,
+                      baseline: str, bode: dict, h2: NrroH2Limit, record: dict,
                       nrpe: dict[str, float | None]) -> list[Callable[[Page], None]]:
     """The report sections of a redesign, each a function of the page."""
     dt = designs[baseline].dt
@@ -94,9 +94,9 @@ def redesign_sections(data: RedesignData, settings: RedesignSettings, designs: d
     def bound(page: Page) -> None:
         page.heading("Gap to the H2 limit")
         page.text(f"The least NRPE3σ any LTI controller reaches on the nominal {record['h2_limit']['plant']} plant "
-                  f"under the benchmark's NRRO models (LQG with vanishing control weight, exact Lyapunov variance): "
-                  f"{h2.three_sigma_pct:.3f} %TP. Each candidate's measured NRPE3σ (time domain, nominal plant) "
-                  "and its gap to that limit:")
+                  f"under the drive's NRRO models (LQG with vanishing control weight, exact Lyapunov variance): "
+                  f"{h2.three_sigma_pct:.3f} %TP ({h2.note}). Each candidate's measured NRPE3σ (time domain, "
+                  "nominal plant) and its gap to that limit:")
         page.table(["candidate", "NRPE3σ [%TP]", "H2 limit [%TP]", "gap [%TP]"],
                    [[n, v, h2.three_sigma_pct, None if v is None else v - h2.three_sigma_pct] for n, v in nrpe.items()])
         rows = [[t["candidate"], t["worst_pes_3sigma_ratio"], "yes" if t["met_pes"] else "no", t["rpe_pp_ratio"],

@@ -11,15 +11,15 @@ import numpy as np
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.plants import PlantCase, discretize
 from dualservo.validation.cache import RunCache
-from dualservo.validation.disturbances import NSS_FLUTTER, DisturbanceModel, Disturbances, FlutterMode, generate
+from dualservo.validation.disturbances import DisturbanceModel, Disturbances, FlutterMode, generate
 from dualservo.validation.engine import SimulationResult, simulate
 from dualservo.validation.metrics import PesMetrics, case_metrics, worst_case
 from dualservo.validation.stability import CaseStability, stability_sweep
 from joblib import Parallel, delayed
 from threadpoolctl import threadpool_limits
 
-__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep",
-           "seed_sweep_record"]
+__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "make_disturbances", "pes_spectra",
+           "Spectra", "seed_sweep", "seed_sweep_record"]
 
 
 @dataclass(frozen=True)
@@ -61,18 +61,14 @@ class CandidateEvaluation:
         return [s.label for s in self.stability if not s.stable]
 
 
-def disturbance_model(spec) -> DisturbanceModel:
-    """The benchmark's disturbances as a problem's ``[validation]`` section sets them."""
-    flutter = tuple(FlutterMode(m.freq_hz, m.damping, m.peak_track * spec.flutter_scale) for m in NSS_FLUTTER)
-    return DisturbanceModel(
-        sources=tuple(spec.sources),
-        seed=spec.seed,
-        sensor_noise_sigma_track=spec.sensor_noise_sigma_track,
-        force_sigma_A=spec.force_sigma_A,
-        flutter=flutter,
-        rro_amplitudes_track=tuple(a * spec.rro_scale for a in (0.15, 0.03, 0.006)),
-        rro_sequence_scale=spec.rro_scale,
-    )
+def disturbance_model(spec, drive: DisturbanceModel) -> DisturbanceModel:
+    """A drive's disturbances as a problem's ``[validation]`` section selects and scales
+    them: its ``sources`` and ``seed``, the flutter amplitudes times ``flutter_scale`` and
+    the RRO sinusoids and sequence times ``rro_scale`` [-]."""
+    flutter = tuple(FlutterMode(m.freq_hz, m.damping, m.peak_track * spec.flutter_scale) for m in drive.flutter)
+    rro = replace(drive.rro, amplitudes_track=tuple(a * spec.rro_scale for a in drive.rro.amplitudes_track),
+                  sequence_scale=spec.rro_scale)
+    return replace(drive, sources=tuple(spec.sources), seed=spec.seed, flutter=flutter, rro=rro)
 
 
 def pes_spectra(pes: np.ndarray, dt: float, period: int, *, blocks: int = 64) -> Spectra:
@@ -147,18 +143,18 @@ def nominal_plants(cases: tuple[PlantCase, ...], dt: float):
     return discretize(c.vcm, dt), (None if c.pzt is None else discretize(c.pzt, dt))
 
 
-def make_disturbances(spec, dt: float, period: int) -> Disturbances:
-    """One realisation of the benchmark disturbances over ``spec.revolutions`` revolutions
-    of ``period`` samples at sample time ``dt`` [s] (``spec``: a problem's ``[validation]``)."""
-    return generate(disturbance_model(spec), dt, spec.revolutions * period, period=period)
+def make_disturbances(model: DisturbanceModel, revolutions: int, dt: float, period: int) -> Disturbances:
+    """One realisation of ``model`` over ``revolutions`` revolutions of ``period`` samples
+    at sample time ``dt`` [s]."""
+    return generate(model, dt, revolutions * period, period=period)
 
 
-def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed: int, dt: float, period: int,
-              nominal_first: bool) -> dict:
+def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, model: DisturbanceModel, seed: int,
+              dt: float, period: int, nominal_first: bool) -> dict:
     """One disturbance realisation on the given (stable) cases: worst metrics, and the
     nominal ones when ``cases[0]`` is the nominal plant."""
     with threadpool_limits(1):
-        dist = generate(replace(disturbance_model(spec), seed=seed), dt, spec.revolutions * period, period=period)
+        dist = make_disturbances(replace(model, seed=seed), spec.revolutions, dt, period)
         sim = simulate(design, list(cases), dist, period=period, stroke_limit_track=spec.stroke_limit_track,
                        saturate=spec.saturate, record=0, chunks=1)
     metrics = case_metrics(sim)
@@ -169,26 +165,28 @@ def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, seed:
 
 
 def seed_sweep(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[PlantCase, ...], spec, dt: float,
-               period: int, *, jobs: int = 1) -> list[dict]:
-    """The candidate on further disturbance seeds (``validation.extra_seeds``), on the
-    cases it is stable on; one joblib task per seed, so a Dask executor spreads them."""
+               period: int, *, disturbances: DisturbanceModel, jobs: int = 1) -> list[dict]:
+    """The candidate on further disturbance seeds (``validation.extra_seeds``) of
+    ``disturbances``, on the cases it is stable on; one joblib task per seed, so a Dask
+    executor spreads them."""
     stable = tuple(c for c, s in zip(cases, ev.stability) if s.stable)
     if not stable or not spec.extra_seeds:
         return []
     nominal_first = bool(ev.stability[0].stable)
-    tasks = [delayed(_seed_job)(design, stable, spec, s, dt, period, nominal_first) for s in spec.extra_seeds]
+    tasks = [delayed(_seed_job)(design, stable, spec, disturbances, s, dt, period, nominal_first)
+             for s in spec.extra_seeds]
     return list(Parallel(n_jobs=min(jobs, len(tasks)))(tasks)) if jobs > 1 and len(tasks) > 1 else [
         t[0](*t[1], **t[2]) for t in tasks]
 
 
 def seed_sweep_record(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[PlantCase, ...], spec,
-                      dt: float, period: int, *, jobs: int = 1) -> dict:
+                      dt: float, period: int, *, disturbances: DisturbanceModel, jobs: int = 1) -> dict:
     """result.json ``seed_sweep`` of one candidate: its runs on ``spec.seed`` (``ev``)
     and on every further seed, and the spread of the worst-case PES3σ and RPEpp [%TP]
     over them."""
     first = {"seed": spec.seed, "nominal": None if ev.nominal is None else ev.nominal.as_dict(),
              "worst_case": None if ev.worst is None else ev.worst.as_dict(), "diverged": 0}
-    runs = [first] + seed_sweep(ev, design, cases, spec, dt, period, jobs=jobs)
+    runs = [first] + seed_sweep(ev, design, cases, spec, dt, period, disturbances=disturbances, jobs=jobs)
     worst = [r["worst_case"]["pes_3sigma_pct"] for r in runs if r["worst_case"]]
     rpe = [r["worst_case"]["rpe_pp_pct"] for r in runs if r["worst_case"]]
     return {"runs": runs, "worst_pes_3sigma_pct": {"min": min(worst, default=None), "max": max(worst, default=None),

@@ -1,0 +1,268 @@
+"""From a problem's ``[disturbances]`` table (:mod:`dualservo.disturbance_spec`) to the
+:class:`~dualservo.validation.disturbances.DisturbanceModel` a run simulates.
+
+Converts nm to track with the drive's track pitch, reads the RRO sequence file, and
+checks what the schema cannot on its own: the sequence's length against the servo
+sectors, the RRO harmonics below Nyquist, every shaped part proper, stable and at the
+PES sample time (a PSD table sorted, non-negative, below Nyquist). Each failure is one
+``(key, reason)`` of a :class:`~dualservo.problem.ProblemError`. A problem without a
+``[disturbances]`` table takes the NSS benchmark's, ``problems/drives/nss_disturbances.toml``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import scipy.io
+from pydantic import ValidationError
+
+from dualservo.disturbance_spec import DisturbancesSpec, ForceShapedSpec, PositionNoiseSpec, PositionShapedSpec
+from dualservo.problem import Problem, ProblemError, read_problem_data
+from dualservo.validation.disturbances import (
+    DisturbanceModel,
+    FilteredNoise,
+    FlutterMode,
+    Noise,
+    PsdNoise,
+    Rro,
+    ShapedNoise,
+)
+from dualservo.validation.study import disturbance_model
+
+__all__ = [
+    "NSS_DISTURBANCES",
+    "TRACK_PITCH_NM_DEFAULT",
+    "drive_disturbances",
+    "nss_disturbances_spec",
+    "problem_disturbances",
+    "read_sequence",
+    "track_pitch_nm",
+]
+
+NSS_DISTURBANCES = Path(__file__).resolve().parents[1] / "problems" / "drives" / "nss_disturbances.toml"
+"""The NSS benchmark's ``[disturbances]``: the default of a problem that gives none."""
+
+TRACK_PITCH_NM_DEFAULT = 254.0
+"""The NSS benchmark's track pitch [nm] (100 kTPI), used until ``[drive]`` gives one."""
+
+MAX_SEQUENCE_FILE_BYTES = 10_000_000
+"""Largest RRO sequence file read [bytes]: one revolution of at most 2000 sectors."""
+
+
+def track_pitch_nm(problem: Problem) -> float:
+    """The drive's track pitch [nm], which converts the nm keys of ``[disturbances]``.
+
+    MERGE (drives as data): ``[drive].track_pitch_nm`` is being added to the schema by
+    the drive-files work; until it is there, the NSS benchmark's 254 nm. Once merged,
+    replace the body by ``return problem.drive.track_pitch_nm``.
+    """
+    pitch = getattr(getattr(problem, "drive", None), "track_pitch_nm", None)
+    return TRACK_PITCH_NM_DEFAULT if pitch is None else float(pitch)
+
+
+def read_sequence(path: str | Path) -> np.ndarray:
+    """One revolution of RRO from a file: ``.txt`` (or ``.csv``: values separated by
+    newlines, commas or blanks, ``#`` starting a comment), ``.npy`` (one array) or
+    ``.mat`` (one numeric variable), as a ``(n,)`` float array in the file's unit.
+
+    Raises
+    ------
+    ValueError
+        The file is missing, unreadable, too large, of another format, or holds no
+        finite one-dimensional sequence; the message says which.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if not path.is_file():
+            raise ValueError(f"{path} is not a file")
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if size > MAX_SEQUENCE_FILE_BYTES:
+        raise ValueError(f"{path} has {size} bytes, more than {MAX_SEQUENCE_FILE_BYTES} for one revolution")
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".txt", ".csv"):
+            values = _text_values(path.read_bytes().decode("utf-8"), path)
+        elif suffix == ".npy":
+            values = np.load(path, allow_pickle=False)
+        elif suffix == ".mat":
+            values = _mat_values(path)
+        else:
+            raise ValueError(f"{path}: unknown format {suffix or '(no suffix)'!r}; use .txt (one value a line), "
+                             ".npy or .mat")
+    except (OSError, UnicodeDecodeError, EOFError, scipy.io.matlab.MatReadError) as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from None
+    except ValueError as exc:
+        raise ValueError(str(exc) if str(path) in str(exc) else f"cannot read {path}: {exc}") from None
+    array = np.asarray(values)
+    if array.dtype.kind not in "iuf":
+        raise ValueError(f"{path} holds {array.dtype} values, not real numbers")
+    array = np.squeeze(array.astype(float))
+    if array.ndim != 1 or array.size < 1:
+        raise ValueError(f"{path} holds an array of shape {np.shape(values)}, not one sequence")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{path} holds a value that is not finite (sample {int(np.argmin(np.isfinite(array)))})")
+    return array
+
+
+def _text_values(text: str, path: Path) -> list[float]:
+    values = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        for token in line.split("#", 1)[0].replace(",", " ").split():
+            try:
+                values.append(float(token))
+            except ValueError:
+                raise ValueError(f"{path}, line {number}: {token!r} is not a number") from None
+    return values
+
+
+def _mat_values(path: Path) -> np.ndarray:
+    data = {k: v for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}
+    arrays = {k: v for k, v in data.items() if isinstance(v, np.ndarray) and v.dtype.kind in "iuf"}
+    if len(arrays) != 1:
+        raise ValueError(f"{path} holds {len(arrays)} numeric arrays ({', '.join(sorted(arrays)) or 'none'}); "
+                         "keep the sequence alone in it")
+    return next(iter(arrays.values()))
+
+
+def nss_disturbances_spec() -> DisturbancesSpec:
+    """The NSS benchmark's ``[disturbances]`` (:data:`NSS_DISTURBANCES`).
+
+    Raises
+    ------
+    ProblemError
+        The bundled file is missing (an install without ``problems/``) or invalid.
+    """
+    try:
+        data = read_problem_data(NSS_DISTURBANCES)
+    except ProblemError as exc:
+        raise ProblemError("", [("disturbances", f"no [disturbances] given, and the default {NSS_DISTURBANCES} "
+                                 f"cannot be used ({'; '.join(r for _, r in exc.errors)}); give the drive's "
+                                 "[disturbances]")]) from None
+    try:
+        return DisturbancesSpec.model_validate(data.get("disturbances", {}))
+    except ValidationError as exc:
+        raise ProblemError(str(NSS_DISTURBANCES), [
+            (".".join(["disturbances", *map(str, e["loc"])]), e["msg"]) for e in exc.errors()]) from None
+
+
+def _position_part(part: PositionShapedSpec, pitch: float) -> ShapedNoise:
+    if part.form == "tf":
+        gain = 1.0 / pitch if part.unit == "nm" else 1.0
+        return FilteredNoise(tuple(c * gain for c in part.num or ()), tuple(part.den or ()), part.dt_s)
+    key = part.psd_key()
+    gain = 1.0 / pitch**2 if key == "psd_nm2_per_hz" else 1.0
+    return PsdNoise(tuple(part.f_hz or ()), tuple(v * gain for v in getattr(part, key)))
+
+
+def _force_part(part: ForceShapedSpec) -> ShapedNoise:
+    if part.form == "tf":
+        return FilteredNoise(tuple(part.num or ()), tuple(part.den or ()), part.dt_s)
+    return PsdNoise(tuple(part.f_hz or ()), tuple(part.psd_A2_per_hz or ()))
+
+
+def _checked(parts: list[ShapedNoise], key: str, dt: float, errors: list[tuple[str, str]]) -> tuple[ShapedNoise, ...]:
+    for k, part in enumerate(parts):
+        try:
+            part.check(dt)
+        except ValueError as exc:
+            errors.append((f"{key}.shaped[{k}]", str(exc)))
+    return tuple(parts)
+
+
+def _position_noise(spec: PositionNoiseSpec | None, key: str, pitch: float, dt: float,
+                    errors: list[tuple[str, str]]) -> Noise:
+    if spec is None:
+        return Noise()
+    parts = _checked([_position_part(p, pitch) for p in spec.shaped], key, dt, errors)
+    return Noise(spec.sigma(pitch), parts)
+
+
+def drive_disturbances(spec: DisturbancesSpec, *, sectors: int, dt: float, track_pitch_nm: float,
+                       key: str = "disturbances") -> DisturbanceModel:
+    """A ``[disturbances]`` table as a :class:`DisturbanceModel` [track, A], every source on, seed 1.
+
+    Parameters
+    ----------
+    spec : DisturbancesSpec
+        The validated table.
+    sectors : int
+        Servo sectors per revolution [-]: the RRO sequence's length.
+    dt : float
+        PES sample time [s].
+    track_pitch_nm : float
+        Track pitch [nm], converting the nm keys to track.
+    key : str
+        The dotted key of the table, for the error lines.
+
+    Raises
+    ------
+    ProblemError
+        Every error found, keyed below ``key`` (path left for the caller to set).
+    """
+    errors: list[tuple[str, str]] = []
+    pitch = track_pitch_nm
+    sensor = _position_noise(spec.sensor_noise, f"{key}.sensor_noise", pitch, dt, errors)
+    windage = _position_noise(spec.windage, f"{key}.windage", pitch, dt, errors)
+    force = Noise()
+    if spec.force is not None:
+        parts = _checked([_force_part(p) for p in spec.force.shaped], f"{key}.force", dt, errors)
+        force = Noise(spec.force.sigma_A or 0.0, parts)
+    flutter = tuple(
+        FlutterMode(m.freq_hz, m.damping, m.peak_track if m.peak_track is not None else (m.peak_nm or 0.0) / pitch)
+        for m in spec.flutter
+    )
+    rro = Rro()
+    if spec.rro is not None:
+        r = spec.rro
+        high = [h for h in r.harmonics if 2 * h >= sectors]
+        if high:
+            errors.append((f"{key}.rro.harmonics", f"{high} at or above Nyquist: a revolution of {sectors} "
+                           f"sectors holds harmonics below {sectors / 2:g}"))
+        sequence: tuple[float, ...] = ()
+        if r.sequence_file is not None:
+            try:
+                values = read_sequence(r.sequence_file)
+            except ValueError as exc:
+                errors.append((f"{key}.rro.sequence_file", str(exc)))
+            else:
+                if values.size != sectors:
+                    errors.append((f"{key}.rro.sequence_file", f"has {values.size} samples, the drive has {sectors} "
+                                   f"sectors per revolution ({r.sequence_file})"))
+                sequence = tuple(values / pitch) if r.sequence_unit == "nm" else tuple(values)
+        rro = Rro(tuple(r.harmonics), r.amplitudes(pitch), sequence)
+    if errors:
+        raise ProblemError("", errors)
+    return DisturbanceModel(sensor_noise=sensor, force=force, flutter=flutter, windage=windage, rro=rro)
+
+
+def problem_disturbances(problem: Problem) -> DisturbanceModel | None:
+    """The disturbances a run of ``problem`` simulates: the drive's ``[disturbances]``
+    (the NSS benchmark's when absent) with the ``[validation]`` section's sources, seed
+    and scale factors; None for a problem without ``[validation]``. A ``[disturbances]``
+    table the problem gives is checked even then.
+
+    Raises
+    ------
+    ProblemError
+        Every error found, keyed (path left for the caller to set).
+    """
+    given = problem.disturbances
+    if given is None and problem.validation is None:
+        return None
+    sectors, dt, pitch = problem.timing.sectors, problem.timing.dt, track_pitch_nm(problem)
+    if given is not None:
+        drive = drive_disturbances(given, sectors=sectors, dt=dt, track_pitch_nm=pitch)
+    else:
+        default = nss_disturbances_spec()
+        try:
+            drive = drive_disturbances(default, sectors=sectors, dt=dt, track_pitch_nm=pitch)
+        except ProblemError as exc:
+            reasons = "; ".join(f"{k}: {r}" for k, r in exc.errors)
+            raise ProblemError("", [("disturbances", f"no [disturbances] given, and the default, the NSS benchmark's "
+                                     f"({NSS_DISTURBANCES.name}), does not fit this drive: {reasons}; give the "
+                                     "drive's [disturbances]")]) from None
+    return None if problem.validation is None else disturbance_model(problem.validation, drive)
+
