@@ -19,6 +19,7 @@ import scipy.io
 import scipy.linalg as sla
 import scipy.signal as sig
 import tomli_w
+from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.grids import variance_grid
 from dualservo.design.lti import freqresp
 from dualservo.design.plants import discretize
@@ -337,7 +338,9 @@ def test_windage_through_the_seed_loop_matches_nrro_variance(built, nss):
     """The seed's dual-stage loop (nominal plant, RDOBs off to keep the closed loop small),
     windage only, as a transfer function and as a PSD table: NRPE3σ of the simulation
     against the spectral prediction (as tests/test_engine.py checks the NSS sources)."""
-    d = replace(built.candidates["dual_stage_rdob"], vcm_dob=None, pzt_dob=None, name="dual_stage")
+    rdob = built.candidates["dual_stage_rdob"]
+    # a new design, not dataclasses.replace: replace would share the original's cache of controllers
+    d = DualStageDesign(rdob.dt, rdob.vcm, rdob.pzt, rdob.pm_hat, None, None, name="dual_stage")
     case = built.cases[0]
     cl = d.closed_loop(discretize(case.vcm, built.dt), discretize(case.pzt, built.dt))
     f = variance_grid(built.dt, 220)
