@@ -20,7 +20,7 @@ from dualservo.design.lti import close_plant, freqresp, gain, series
 from dualservo.design.margins import Margins, margin_grid, margins
 from dualservo.design.rdob import DisturbanceObserver
 
-__all__ = ["LoopController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
+__all__ = ["LoopController", "GivenController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
 
 CLOSED_LOOP_INPUTS = ("force_disturbance_A", "output_disturbance_track", "sensor_noise_track")
 CLOSED_LOOP_OUTPUTS = ("pes_track", "pzt_displacement_track", "vcm_input_A", "pzt_input_V")
@@ -48,6 +48,21 @@ class LoopController:
 
 
 @dataclass(frozen=True)
+class GivenController:
+    """A feedback controller from ``e`` to ``u`` given as a discrete system (a published
+    controller, read from its matrices) in place of the LQG/LTR recipe.
+
+    MERGE (bring your own controller): the schema-level candidates of that work may
+    replace this; it is the minimal form :class:`DualStageDesign` needs (``ss()``).
+    """
+
+    system: control.StateSpace
+
+    def ss(self) -> control.StateSpace:
+        return self.system
+
+
+@dataclass(frozen=True)
 class DualStageDesign:
     """A single- or dual-stage design in the decoupled structure, RDOBs optional.
 
@@ -64,8 +79,8 @@ class DualStageDesign:
     """
 
     dt: float
-    vcm: LoopController
-    pzt: LoopController | None = None
+    vcm: LoopController | GivenController
+    pzt: LoopController | GivenController | None = None
     pm_hat: control.StateSpace | None = None
     vcm_dob: DisturbanceObserver | None = None
     pzt_dob: DisturbanceObserver | None = None

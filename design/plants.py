@@ -15,6 +15,7 @@ import control
 import numpy as np
 import scipy.linalg as sla
 from dualservo.design.lti import pure_delay
+from dualservo.design.multirate import MultirateInput, lift
 
 __all__ = [
     "resonance_inverse",
@@ -29,7 +30,7 @@ __all__ = [
     "rpm_sample_time",
 ]
 
-ModeNumerator = Literal["g_wn2", "k_g", "k_g_wn2"]
+ModeNumerator = Literal["g_wn2", "k_g", "k_g_wn2", "k_g_unit_dc"]
 """How a mode's numerator is formed from its gain ``g``, the plant gain ``K`` and ``wn``.
 
 ``"g_wn2"``
@@ -39,6 +40,10 @@ ModeNumerator = Literal["g_wn2", "k_g", "k_g_wn2"]
     ``K g`` — the NSS benchmark's form ``Kp g_i / (s^2 + 2 zeta wn s + wn^2)``.
 ``"k_g_wn2"``
     ``K g wn^2`` — mode gains relative to the static gain: ``K (1 + sum g_i wn^2/(...))``.
+``"k_g_unit_dc"``
+    ``K g / |sum_j g_j / wn_j^2|`` — the modes' sum normalised to DC gain ``K`` for the
+    plant's own frequencies, so that it stays ``K`` under any frequency variation (the
+    IEEJ 2022 benchmark's PZT, ``docs/ieej2022.md``, "The plant").
 """
 
 
@@ -63,8 +68,10 @@ class ModalPlant:
 
     Attributes
     ----------
-    rigid : {"double_integrator", "static"}
-        ``K / s^2`` (the VCM, eq. (1)) or the feedthrough ``K`` (the PZT, eq. (2)).
+    rigid : {"double_integrator", "static", "none"}
+        ``K / s^2`` (the VCM, eq. (1)), the feedthrough ``K`` (the PZT, eq. (2)), or no
+        such term (the NSS benchmark's form, whose first mode is a low-frequency
+        "rigid-body" mode; a PZT without static term).
     gain : float
         ``K``: ``K_V = k_y k_v`` [track/(s^2 A)] for the VCM, ``K_p`` [track/V] for the PZT.
     modes : tuple of Mode
@@ -75,6 +82,10 @@ class ModalPlant:
         Pure input delay [s] (computation and hold); discretised exactly.
     loop_gain : float
         Multiplier on the whole plant (the benchmark's loop-gain variation).
+    multirate : MultirateInput or None
+        The control input at a multiple of the PES rate, with its interpolation and
+        multirate filter (:mod:`design.multirate`); :func:`discretize` then returns the
+        lifted PES-rate model. :meth:`response_s` stays the continuous plant's.
 
     Raises
     ------
@@ -84,12 +95,13 @@ class ModalPlant:
         that ``w^2``, ``2 zeta w`` or a mode numerator overflows).
     """
 
-    rigid: Literal["double_integrator", "static"]
+    rigid: Literal["double_integrator", "static", "none"]
     gain: float
     modes: tuple[Mode, ...] = ()
     mode_numerator: ModeNumerator = "g_wn2"
     input_delay_s: float = 0.0
     loop_gain: float = 1.0
+    multirate: MultirateInput | None = None
 
     def __post_init__(self) -> None:
         if self.input_delay_s < 0:
@@ -111,12 +123,18 @@ class ModalPlant:
             return g * w2
         if self.mode_numerator == "k_g":
             return self.gain * g
+        if self.mode_numerator == "k_g_unit_dc":
+            dc = abs(float(np.sum(g / w2)))
+            if not dc > 0:
+                raise ValueError("k_g_unit_dc: the modes' DC gain sum g_i / wn_i^2 is zero; it cannot be normalised")
+            return self.gain * g / dc
         return self.gain * g * w2
 
     def response_s(self, f_hz: np.ndarray) -> np.ndarray:
         """Continuous frequency response ``G(j 2 pi f)`` (input delay included)."""
         s = 2j * np.pi * np.asarray(f_hz, dtype=float)
-        rigid = self.gain / s**2 if self.rigid == "double_integrator" else self.gain + 0 * s
+        rigid = (self.gain / s**2 if self.rigid == "double_integrator"
+                 else self.gain + 0 * s if self.rigid == "static" else 0 * s)
         out = rigid
         for m, n in zip(self.modes, self.mode_numerators()):
             w = 2 * np.pi * m.freq_hz
@@ -155,7 +173,7 @@ def continuous_ss(plant: ModalPlant) -> tuple[np.ndarray, np.ndarray, np.ndarray
         blocks_A.append(np.array([[0.0, 1.0], [0.0, 0.0]]))
         blocks_B.append(np.array([[0.0], [k * plant.gain]]))
         blocks_C.append(np.array([[1.0, 0.0]]))
-    else:
+    elif plant.rigid == "static":
         D = k * plant.gain
     for m, n in zip(plant.modes, plant.mode_numerators()):
         w = 2 * np.pi * m.freq_hz
@@ -183,7 +201,8 @@ def _zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, 
 
 
 def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
-    """Exact zero-order-hold discretisation at ``dt`` [s], input delay included.
+    """Exact zero-order-hold discretisation at ``dt`` [s], input delay included; a plant
+    with a multirate input (``plant.multirate``) lifted to ``dt`` (:func:`design.multirate.lift`).
 
     A delay ``tau = d dt + theta`` (``0 <= theta < dt``) gives
     ``x+ = Phi x + Gamma_0 u(k-d) + Gamma_1 u(k-d-1)`` with
@@ -214,6 +233,11 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     if not dt > 0:
         raise ValueError(f"sample time must be > 0 s, got {dt}")
     A, B, C, D = continuous_ss(plant)
+    if plant.multirate is not None:
+        if plant.input_delay_s != 0.0 or np.any(D != 0):
+            raise ValueError("a plant with a multirate input must be strictly proper and without input delay "
+                             f"(input delay {plant.input_delay_s} s, feedthrough {D.item()})")
+        return lift(A, B, C, dt, plant.multirate)
     n = A.shape[0]
     whole, frac = divmod(plant.input_delay_s, dt)
     d = int(round(whole))
