@@ -95,11 +95,13 @@ def build_ieej2022(path: Path = DRIVES / "ieej2022.toml", *, port_rounding: bool
         return _ss(block, port_rounding=port_rounding)
 
     v, p = data["plant"]["vcm"], data["plant"]["pzt"]
-    vcm = ModalPlant("double_integrator", v["kv_m_per_s2_per_A"] / pitch_m,
-                     tuple(Mode(m["freq_hz"], m["damping"], m["gain"]) for m in v["modes"]), v["mode_numerator"],
+    def modes(spec: dict) -> tuple[Mode, ...]:
+        return tuple(Mode(m["freq_hz"], m["damping"], m["gain"]) for m in spec["modes"])
+
+    vcm = ModalPlant("double_integrator", v["kv_m_per_s2_per_A"] / pitch_m, modes(v), v["mode_numerator"],
                      multirate=MultirateInput(ratio, filt(v["multirate_filter"])))
-    pzt = ModalPlant("none", p["kp_track_per_V"], tuple(Mode(m["freq_hz"], m["damping"], m["gain"]) for m in p["modes"]),
-                     p["mode_numerator"], multirate=MultirateInput(ratio, filt(p["multirate_filter"])))
+    pzt = ModalPlant("none", p["kp_track_per_V"], modes(p), p["mode_numerator"],
+                     multirate=MultirateInput(ratio, filt(p["multirate_filter"])))
     ps = drive["plant_sets"]["nine_cases"]
     cases = []
     for pg in ps["pzt_gains"]:
