@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.dualstage import DualStageDesign, LoopController
 from dualservo.design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
 from dualservo.design.grids import midway_grid
 from dualservo.design.loop import decoupled_sensitivity, sensitivity
@@ -173,7 +173,7 @@ def figure_data(
 
     fig4 = {}
     for name, ctl in (("vcm", design.vcm), ("pzt", design.pzt)):
-        if ctl is None:
+        if not isinstance(ctl, LoopController):  # a given controller has no LQG/LTR target loop
             continue
         ltr = ctl.ltr
         fig4[f"{name}_lqg_loop"] = freqresp(series(ltr.controller, ltr.dpm), f_hz)
