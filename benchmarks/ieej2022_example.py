@@ -30,6 +30,7 @@ from dualservo.design.dualstage import DualStageDesign, GivenController
 from dualservo.design.multirate import MultirateInput
 from dualservo.design.plants import ModalPlant, Mode, PlantCase
 from dualservo.design.plantsets import vary
+from dualservo.disturbance_spec import DisturbancesSpec, SectionSpec, resolve_paths
 from dualservo.validation.sampled_data import SampledDataRun, SubsampledNoise, simulate_sampled_data, subsampled_noise
 
 DRIVES = Path(__file__).resolve().parents[1] / "problems" / "drives"
@@ -69,12 +70,12 @@ def _ss(block: dict, input_scale: float = 1.0, *, port_rounding: bool = False) -
     return control.ss(A, B * input_scale, C, D * input_scale, block["sample_time_s"])
 
 
-def _poly(sections: list[dict]) -> np.ndarray:
+def _poly(sections: list[SectionSpec]) -> np.ndarray:
     """prod of (s + w) and (s^2 + 2 zeta w s + w^2), w = 2 pi f (drive file's sections)."""
     p = np.array([1.0])
     for sec in sections:
-        w = 2 * np.pi * sec["freq_hz"]
-        p = np.polymul(p, [1.0, w] if "damping" not in sec else [1.0, 2 * sec["damping"] * w, w * w])
+        w = 2 * np.pi * sec.freq_hz
+        p = np.polymul(p, [1.0, w] if sec.damping is None else [1.0, 2 * sec.damping * w, w * w])
     return p
 
 
@@ -82,6 +83,8 @@ def build_ieej2022(path: Path = DRIVES / "ieej2022.toml", *, port_rounding: bool
     """The drive, its nine cases, the example controller and the disturbance sources;
     ``port_rounding``: the controller's matrices rounded to the port's 4 digits."""
     data = tomllib.loads(path.read_text())
+    resolve_paths(data, path.parent)
+    dist = DisturbancesSpec.model_validate(data["disturbances"])  # the schema's [disturbances]
     timing, drive = data["timing"], data["drive"]
     dt = 60.0 / (timing["rpm"] * timing["sectors"])
     pitch_m = drive["track_pitch_nm"] * 1e-9
@@ -118,14 +121,15 @@ def build_ieej2022(path: Path = DRIVES / "ieej2022.toml", *, port_rounding: bool
     design = DualStageDesign(dt, GivenController(_ss(doc["vcm"]["feedback"], pitch_m, port_rounding=port_rounding)),
                              GivenController(_ss(doc["pzt"]["feedback"], pitch_m, port_rounding=port_rounding)), zero,
                              name="ieej2022_example")
-    sub = data["disturbances"]["subsampled"]
-    sources = tuple((s["at"], SubsampledNoise(tuple(s["gain"] * _poly(s.get("numerator", []))),
-                                              tuple(_poly(s["denominator"])), s["seed"]))
-                    for s in sub["sources"])
-    rro = data["disturbances"]["rro"]
-    seq = np.loadtxt(path.parent / rro["sequence_file"], comments="#")
+    sub, rro = dist.subsampled, dist.rro
+    if sub is None or rro is None or rro.sequence_file is None or rro.at != "pes" or rro.sequence_unit != "nm":
+        raise ValueError(f"{path}: the IEEJ drive needs [disturbances.subsampled] and an RRO sequence in nm at the PES")
+    sources = tuple((s.at, SubsampledNoise(tuple(s.gain * _poly(s.numerator)), tuple(_poly(s.denominator)), s.seed,
+                                           s.feedthrough))
+                    for s in sub.sources)
+    seq = np.loadtxt(rro.sequence_file, comments="#")
     return Ieej2022(dt, timing["sectors"], pitch_m, tuple(cases), design, sources, seq * 1e-9,
-                    sub["steps_per_sample"], sub["duration_s"], sub["transient_s"], sub["window_revolutions"])
+                    sub.steps_per_sample, sub.duration_s, sub.transient_s, sub.window_revolutions)
 
 
 def run_case(drive: Ieej2022, index: int, noise: dict[str, np.ndarray] | None = None) -> SampledDataRun:

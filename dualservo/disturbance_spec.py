@@ -29,6 +29,9 @@ __all__ = [
     "PositionNoiseSpec",
     "PositionShapedSpec",
     "RroSpec",
+    "SectionSpec",
+    "SubsampledSourceSpec",
+    "SubsampledSpec",
     "resolve_paths",
 ]
 
@@ -212,6 +215,10 @@ class RroSpec(_Strict):
         "comments), .npy or .mat (one array); a path relative to the TOML file that names it"
     )
     sequence_unit: Literal["track", "nm"] | None = Field(None, description="unit of the sequence file's values")
+    at: Literal["head_position", "pes"] = Field(
+        "head_position", description="where it enters: the head position (the NSS benchmark), or the PES alone, "
+        "e = -y + d_RRO, not part of the head position (the IEEJ 2022 benchmark)"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> RroSpec:
@@ -230,6 +237,62 @@ class RroSpec(_Strict):
         return tuple(a / track_pitch_nm for a in self.amplitudes_nm or ())
 
 
+class SectionSpec(_Strict):
+    """A monic factor of a transfer function in ``s``: ``s + 2 pi f`` (no damping) or
+    ``s^2 + 2 zeta (2 pi f) s + (2 pi f)^2``."""
+
+    freq_hz: PositiveFloat = Field(description="corner or natural frequency f [Hz]")
+    damping: NonNegFloat | None = Field(None, description="damping ratio zeta [-]; absent: a first-order factor")
+
+    @property
+    def order(self) -> int:
+        return 1 if self.damping is None else 2
+
+
+class SubsampledSourceSpec(_Strict):
+    """A source generated below the PES sample time, as the IEEJ 2022 benchmark does:
+    ``gain * prod(numerator) / prod(denominator)`` ZOH-discretised at ``T_s /
+    steps_per_sample``, driven by uniform noise on [-0.5, 0.5) drawn every sub-step by
+    numpy's legacy Mersenne twister (``RandomState(seed)``, MATLAB's ``rng(seed,
+    'twister')``)."""
+
+    name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="[a-z0-9_]+, unique")
+    at: Literal["vcm_input", "head_position_m"] = Field(
+        description="added to the VCM input [its input unit], or to the head position [m]"
+    )
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = Field(description="seed of numpy.random.RandomState [-]")
+    gain: float = Field(description="the transfer function's gain [unit of `at` per unit noise]")
+    numerator: list[SectionSpec] = Field(default_factory=list, description="factors of the numerator")
+    denominator: Annotated[list[SectionSpec], Field(min_length=1)] = Field(description="factors of the denominator")
+    feedthrough: bool = Field(False, description="keep the discrete filter's feedthrough (the benchmark drops it)")
+
+    @model_validator(mode="after")
+    def _proper(self) -> SubsampledSourceSpec:
+        if sum(f.order for f in self.numerator) > sum(f.order for f in self.denominator):
+            raise ValueError("the numerator's degree exceeds the denominator's: the filter is not proper")
+        return self
+
+
+class SubsampledSpec(_Strict):
+    """Sources generated at ``T_s / steps_per_sample`` and the benchmark's protocol of
+    that drive (simulated by ``dualservo.validation.sampled_data``)."""
+
+    steps_per_sample: Annotated[int, Field(ge=1, le=1000)] = Field(description="sub-steps a PES period [-]")
+    duration_s: PositiveFloat = Field(description="simulated time [s]")
+    transient_s: NonNegFloat = Field(description="time dropped before the figures' window [s]")
+    window_revolutions: Annotated[int, Field(ge=1)] = Field(description="the figures' window [revolutions]")
+    sources: Annotated[list[SubsampledSourceSpec], Field(min_length=1)] = Field(description="the sources, added")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SubsampledSpec:
+        names = [s.name for s in self.sources]
+        if len(set(names)) != len(names):
+            raise ValueError(f"source names must be unique, got {names}")
+        if not self.transient_s < self.duration_s:
+            raise ValueError(f"transient_s {self.transient_s} must be below duration_s {self.duration_s}")
+        return self
+
+
 class DisturbancesSpec(_Strict):
     """A drive's disturbances, in physical units (``hdd_benchmark.md``, "Disturbances",
     for the NSS benchmark's: ``problems/drives/nss_disturbances.toml``). A source absent
@@ -242,6 +305,9 @@ class DisturbancesSpec(_Strict):
         None, description="windage and vibration: shaped noise at the head position, like flutter"
     )
     rro: RroSpec | None = Field(None, description="repeatable runout at the head position")
+    subsampled: SubsampledSpec | None = Field(
+        None, description="sources generated below the PES sample time (the IEEJ 2022 benchmark's)"
+    )
 
 
 def resolve_paths(data: dict, base_dir: Path) -> None:

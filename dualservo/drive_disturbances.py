@@ -203,6 +203,14 @@ def drive_disturbances(spec: DisturbancesSpec, *, sectors: int, dt: float, track
         Every error found, keyed below ``key`` (path left for the caller to set).
     """
     errors: list[tuple[str, str]] = []
+    # The PES-rate realisation cannot hold these; validation.sampled_data simulates them
+    # (benchmarks/ieej2022_example.py).
+    if spec.subsampled is not None:
+        errors.append((f"{key}.subsampled", "sources generated below the PES sample time are simulated by "
+                       "validation.sampled_data (benchmarks/ieej2022_example.py), not yet by a run"))
+    if spec.rro is not None and spec.rro.at == "pes":
+        errors.append((f"{key}.rro.at", "an RRO in the PES alone is simulated by validation.sampled_data "
+                       "(benchmarks/ieej2022_example.py), not yet by a run"))
     pitch = track_pitch_nm
     sensor = _position_noise(spec.sensor_noise, f"{key}.sensor_noise", pitch, dt, errors)
     windage = _position_noise(spec.windage, f"{key}.windage", pitch, dt, errors)

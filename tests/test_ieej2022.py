@@ -61,3 +61,25 @@ def test_window_must_start_at_a_pes_instant():
         sampled_data_figures(y, y, 20, 3, 40)
     with pytest.raises(ValueError, match="runs past"):
         sampled_data_figures(y, y, 20, 80, 40)
+
+
+def test_subsampled_sources_bad_input_keyed():
+    """The new [disturbances] kind: an improper filter and duplicate names are schema
+    errors; a PES-rate run refuses the kind with a keyed line (not a traceback)."""
+    import pydantic
+
+    from dualservo.disturbance_spec import DisturbancesSpec
+    from dualservo.drive_disturbances import drive_disturbances
+    from dualservo.problem import ProblemError
+
+    src = {"name": "a", "at": "head_position_m", "seed": 1, "gain": 1.0, "denominator": [{"freq_hz": 100.0}]}
+    improper = dict(src, numerator=[{"freq_hz": 10.0, "damping": 0.1}])
+    table = {"steps_per_sample": 20, "duration_s": 1.0, "transient_s": 0.1, "window_revolutions": 10}
+    with pytest.raises(pydantic.ValidationError, match="not proper"):
+        DisturbancesSpec.model_validate({"subsampled": dict(table, sources=[improper])})
+    with pytest.raises(pydantic.ValidationError, match="unique"):
+        DisturbancesSpec.model_validate({"subsampled": dict(table, sources=[src, src])})
+    spec = DisturbancesSpec.model_validate({"subsampled": dict(table, sources=[src])})
+    with pytest.raises(ProblemError) as exc:
+        drive_disturbances(spec, sectors=420, dt=1 / 50400, track_pitch_nm=52.697)
+    assert [k for k, _ in exc.value.errors] == ["disturbances.subsampled"]
