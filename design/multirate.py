@@ -176,6 +176,12 @@ def lift(
         P.append(Ab @ P[-1])
         G.append(Ab @ G[-1] + Bb)
     x_of_z = np.hstack([np.eye(n), np.zeros((n, nz - n))])
+    # ZOH integrals over tau = j T_s/(M R), j = 0 .. M-1, from the one of the smallest
+    # step: (Phi, Gam)_{j+1} = (Phi_1 Phi_j, Phi_1 Gam_j + Gam_1), exact in exact arithmetic.
+    step = _zoh(A, B, dt / (M * R))
+    subs = [(np.eye(n), np.zeros((n, 1)))]
+    for _ in range(1, M):
+        subs.append((step[0] @ subs[-1][0], step[0] @ subs[-1][1] + step[1]))
     rows_C, rows_D = [], []
     for m in range(M):
         # instant m T_s/M = r T_u + tau, in integers: m R = r M + j, tau = j T_s/(M R)
@@ -184,7 +190,7 @@ def lift(
             rows_C.append(Cb @ P[r])
             rows_D.append(Cb @ G[r])
             continue
-        Phi_j, Gam_j = _zoh(A, B, j * dt / (M * R))
+        Phi_j, Gam_j = subs[j]
         # u_c,r = Cu [z_r; u] with z_r = P_r z + G_r u
         cu_z = Cu[:, :nz] @ P[r]
         cu_u = Cu[:, :nz] @ G[r] + Cu[:, nz:]

@@ -74,12 +74,21 @@ def subsampled_noise(source: SubsampledNoise, h: float, n: int) -> np.ndarray:
     return _ss_filter(Ad, Bd[:, 0], Cd[0], float(Dd.item()) if source.feedthrough else 0.0, w)
 
 
-@njit(cache=True)
-def _ss_filter(A, B, C, D, u):  # pragma: no cover - compiled
-    """``y(j) = C x(j) + D u(j)``, ``x(j+1) = A x(j) + B u(j)`` from rest, in state space:
-    a transfer-function form (``lfilter``) of these filters, with poles within 2e-5 of
+def _ss_filter(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float, u: np.ndarray) -> np.ndarray:
+    """``y(j) = C x(j) + D u(j)``, ``x(j+1) = A x(j) + B u(j)`` from rest, in state space
+    (``A`` in compressed rows: a modal plant's ZOH model is block diagonal). A
+    transfer-function form (``lfilter``) of these filters, with poles within 2e-5 of
     z = 1 at ``T_s/20``, loses 10 % of the rotational vibration to rounding."""
-    n = A.shape[0]
+    rows, cols = np.nonzero(A)
+    ptr = np.searchsorted(rows, np.arange(A.shape[0] + 1)).astype(np.int64)
+    return _ss_filter_csr(ptr, cols.astype(np.int64), np.ascontiguousarray(A[rows, cols]),
+                          np.ascontiguousarray(B, dtype=float), np.ascontiguousarray(C, dtype=float), float(D),
+                          np.ascontiguousarray(u, dtype=float))
+
+
+@njit(cache=True)
+def _ss_filter_csr(ptr, cols, vals, B, C, D, u):  # pragma: no cover - compiled
+    n = B.size
     x = np.zeros(n)
     t = np.zeros(n)
     y = np.empty(u.size)
@@ -90,10 +99,8 @@ def _ss_filter(A, B, C, D, u):  # pragma: no cover - compiled
         y[j] = acc
         for i in range(n):
             s = B[i] * u[j]
-            for k in range(n):
-                a = A[i, k]
-                if a != 0.0:  # a modal plant's ZOH model is block diagonal
-                    s += a * x[k]
+            for p in range(ptr[i], ptr[i + 1]):
+                s += vals[p] * x[cols[p]]
             t[i] = s
         for i in range(n):
             x[i] = t[i]
@@ -119,15 +126,23 @@ def intersample_outputs(lifted: control.StateSpace, u: np.ndarray) -> np.ndarray
     the controller outputs ``u`` (shape ``(n,)``, one a PES sample): the plant output at
     the ``M`` instants of every period, flattened in time order, shape ``(n * M,)``."""
     A, B, C, D = (np.asarray(m, float) for m in (lifted.A, lifted.B, lifted.C, lifted.D))
-    u = np.asarray(u, float)
-    n = u.size
-    z = np.zeros((n, A.shape[0]))
-    x = np.zeros(A.shape[0])
-    b = B[:, 0]
-    for k in range(n - 1):  # the recursion; the outputs below are one matrix product
-        x = A @ x + b * u[k]
-        z[k + 1] = x
+    u = np.ascontiguousarray(u, dtype=float)
+    z = _ss_states(np.ascontiguousarray(A), np.ascontiguousarray(B[:, 0]), u)
     return (z @ C.T + np.outer(u, D[:, 0])).ravel()
+
+
+@njit(cache=True)
+def _ss_states(A, B, u):  # pragma: no cover - compiled
+    """The states ``x(k)``, ``x(k+1) = A x(k) + B u(k)`` from rest, shape (n_u, n_x)."""
+    n = A.shape[0]
+    z = np.zeros((u.size, n))
+    for k in range(u.size - 1):
+        for i in range(n):
+            s = B[i] * u[k]
+            for j in range(n):
+                s += A[i, j] * z[k, j]
+            z[k + 1, i] = s
+    return z
 
 
 @dataclass(frozen=True)
