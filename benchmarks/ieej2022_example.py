@@ -27,11 +27,14 @@ import control
 import numpy as np
 
 from dualservo.design.dualstage import DualStageDesign, GivenController
+from dualservo.design.lti import series
+from dualservo.design.margins import Margins, margins
 from dualservo.design.multirate import MultirateInput
-from dualservo.design.plants import ModalPlant, Mode, PlantCase
+from dualservo.design.plants import ModalPlant, Mode, PlantCase, discretize
 from dualservo.design.plantsets import vary
 from dualservo.disturbance_spec import DisturbancesSpec, SectionSpec, resolve_paths
 from dualservo.validation.sampled_data import SampledDataRun, SubsampledNoise, simulate_sampled_data, subsampled_noise
+from dualservo.validation.stability import case_stability
 
 DRIVES = Path(__file__).resolve().parents[1] / "problems" / "drives"
 
@@ -145,6 +148,17 @@ def run_case(drive: Ieej2022, index: int, noise: dict[str, np.ndarray] | None = 
         window_steps=M * drive.sectors * drive.window_revolutions)
 
 
+def loop_margins(drive: Ieej2022, index: int) -> tuple[Margins, float]:
+    """Margins of the whole open loop ``L = P_v C_v + P_p C_p`` at the PES rate (the
+    lifted plants, the parallel structure) and the closed loop's spectral radius."""
+    case = drive.cases[index]
+    assert case.pzt is not None
+    pv, pp = discretize(case.vcm, drive.dt), discretize(case.pzt, drive.dt)
+    cv, cp = drive.design.bare_controller("vcm"), drive.design.bare_controller("pzt")
+    loop = control.parallel(series(cv, pv), series(cp, pp))
+    return margins(loop), case_stability(drive.design, case, drive.dt).spectral_radius
+
+
 def disturbances(drive: Ieej2022) -> dict[str, np.ndarray]:
     """The sub-step sequences: the benchmark's round(T_sim/h) + 1 steps, padded with
     one revolution more (the simulator keeps whole revolutions after its first 10 ms)."""
@@ -176,7 +190,8 @@ def main() -> None:
     print(f"drive and disturbances built in {t1 - t0:.2f} s ({noise['pes_track'].size} PES samples, "
           f"{noise['vcm_input'].size} sub-steps)")
     print("case  3sigma [%TP]  published   3sigma [nm]  PZT peak [nm]  published   (at PES instants: %TP, nm)"
-          "   consistency [track]")
+          "   consistency [track]  time   GM [dB] at [Hz]  PM at the first crossover [deg] at [Hz]  smallest PM [deg]"
+          "  closed-loop radius")
     for c in (int(x) for x in args.cases.split(",")):
         t = time.perf_counter()
         r = run_case(drive, c - 1, noise)
@@ -185,7 +200,11 @@ def main() -> None:
         print(f"{c:4d}  {pct:12.3f}  {PUBLISHED_3SIGMA_PCT[c - 1]:9.2f}   {f.y_c_3sigma_m * 1e9:11.3f}  "
               f"{f.pzt_peak_m * 1e9:13.3f}  {PUBLISHED_PZT_PEAK_NM[c - 1]:9.2f}   "
               f"({f.y_c_3sigma_pes_m / drive.track_pitch_m * 100:.3f}, {f.pzt_peak_pes_m * 1e9:.3f})   "
-              f"{r.pes_consistency:.2e}  {time.perf_counter() - t:.2f} s{'  DIVERGED' if r.diverged else ''}")
+              f"{r.pes_consistency:.2e}  {time.perf_counter() - t:.2f} s{'  DIVERGED' if r.diverged else ''}", end="")
+        m, radius = loop_margins(drive, c - 1)
+        first = m.gain_crossings[0]
+        print(f"  {m.gain_margin_db:.2f} at {m.gain_margin_hz:.0f}  {first.margin:.1f} at {first.freq_hz:.0f}"
+              f"  {m.phase_margin_deg:.1f} at {m.phase_margin_hz:.0f}  {radius:.6f}")
     print(f"total {time.perf_counter() - t0:.2f} s")
 
 
