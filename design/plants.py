@@ -1,5 +1,5 @@
-"""Plant models: the full modal VCM and PZT models, their nominal design models, and
-the NSS benchmark's plant variation set.
+"""Plant models: the full modal VCM and PZT models and their nominal design models
+(plant sets: :mod:`design.plantsets`).
 
 Seed report eq. (1)-(6), Table 1; benchmark facts in ``hdd_benchmark.md``.
 Units: position in tracks, VCM input in amperes, PZT input in volts, time in seconds.
@@ -8,7 +8,6 @@ Units: position in tracks, VCM input in amperes, PZT input in volts, time in sec
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from itertools import product
 from typing import Literal
 
 import control
@@ -25,7 +24,6 @@ __all__ = [
     "discretize",
     "nominal_vcm",
     "nominal_pzt",
-    "benchmark_v2_cases",
     "rpm_sample_time",
 ]
 
@@ -63,8 +61,10 @@ class ModalPlant:
 
     Attributes
     ----------
-    rigid : {"double_integrator", "static"}
-        ``K / s^2`` (the VCM, eq. (1)) or the feedthrough ``K`` (the PZT, eq. (2)).
+    rigid : {"double_integrator", "static", "none"}
+        ``K / s^2`` (the VCM, eq. (1)), the feedthrough ``K`` (the PZT, eq. (2)), or no
+        such term (the NSS benchmark's form, whose first mode is a low-frequency
+        "rigid-body" mode; a PZT without static term).
     gain : float
         ``K``: ``K_V = k_y k_v`` [track/(s^2 A)] for the VCM, ``K_p`` [track/V] for the PZT.
     modes : tuple of Mode
@@ -84,7 +84,7 @@ class ModalPlant:
         that ``w^2``, ``2 zeta w`` or a mode numerator overflows).
     """
 
-    rigid: Literal["double_integrator", "static"]
+    rigid: Literal["double_integrator", "static", "none"]
     gain: float
     modes: tuple[Mode, ...] = ()
     mode_numerator: ModeNumerator = "g_wn2"
@@ -116,7 +116,8 @@ class ModalPlant:
     def response_s(self, f_hz: np.ndarray) -> np.ndarray:
         """Continuous frequency response ``G(j 2 pi f)`` (input delay included)."""
         s = 2j * np.pi * np.asarray(f_hz, dtype=float)
-        rigid = self.gain / s**2 if self.rigid == "double_integrator" else self.gain + 0 * s
+        rigid = (self.gain / s**2 if self.rigid == "double_integrator"
+                 else self.gain + 0 * s if self.rigid == "static" else 0 * s)
         out = rigid
         for m, n in zip(self.modes, self.mode_numerators()):
             w = 2 * np.pi * m.freq_hz
@@ -155,7 +156,7 @@ def continuous_ss(plant: ModalPlant) -> tuple[np.ndarray, np.ndarray, np.ndarray
         blocks_A.append(np.array([[0.0, 1.0], [0.0, 0.0]]))
         blocks_B.append(np.array([[0.0], [k * plant.gain]]))
         blocks_C.append(np.array([[1.0, 0.0]]))
-    else:
+    elif plant.rigid == "static":
         D = k * plant.gain
     for m, n in zip(plant.modes, plant.mode_numerators()):
         w = 2 * np.pi * m.freq_hz
@@ -297,53 +298,3 @@ def nominal_vcm(
 def nominal_pzt(km: float, dt: float) -> control.StateSpace:
     """Nominal PZT design model, eq. (5): ``x_m(k+1) = 0 x_m(k) + K_m u_m``, ``y = x_m``."""
     return control.ss([[0.0]], [[km]], [[1.0]], [[0.0]], dt)
-
-
-# NSS benchmark Ver.2, modes 3-7 (the seed's Table 1 VCM modes), as percent changes.
-_V2_DFN = ((0, 0, 0, 0, 0), (2.5, 0.5, 0.5, 0.5, 0.5), (-5, -2, -2, -2, -2))
-_V2_DZETA = ((0, 0, 0, 0, 0), (0, 0, -50, -50, -50), (0, 0, 100, 100, 100))
-_V2_DGAIN = ((0, 0, 0, 0, 0), (20, -200, 0, 0, 0))
-
-
-def benchmark_v2_cases(
-    vcm: ModalPlant,
-    pzt: ModalPlant | None,
-    *,
-    loop_gains: tuple[float, ...] = (1.0, 1.1, 0.9),
-    variations: Literal["ver2", "nominal"] = "ver2",
-) -> list[PlantCase]:
-    """The benchmark's plant set mapped onto the seed's five VCM modes.
-
-    Ver.2 combines three frequency sets, three damping sets and two gain sets into
-    18 plants (benchmark index table: frequency outermost, gain innermost), each at
-    every loop gain; the first case is the nominal plant at loop gain 1. The loop
-    gain multiplies both actuators (a PES-gain variation). The PZT is not part of the
-    benchmark and keeps its nominal modes.
-    """
-    if len(vcm.modes) != 5 and variations == "ver2":
-        raise ValueError(
-            f"the Ver.2 variation set is defined for the seed's 5 VCM modes, got {len(vcm.modes)}"
-        )
-    rows = list(product(range(3), range(3), range(2))) if variations == "ver2" else [(0, 0, 0)]
-    cases = []
-    for lg in loop_gains:
-        for idx, (i, j, k) in enumerate(rows, start=1):
-            modes = tuple(
-                Mode(
-                    m.freq_hz * (1 + _V2_DFN[i][n] / 100),
-                    m.damping * (1 + _V2_DZETA[j][n] / 100),
-                    m.gain * (1 + _V2_DGAIN[k][n] / 100),
-                )
-                for n, m in enumerate(vcm.modes)
-            )
-            v = replace(vcm, modes=modes, loop_gain=vcm.loop_gain * lg)
-            p = None if pzt is None else replace(pzt, loop_gain=pzt.loop_gain * lg)
-            cases.append(
-                PlantCase(
-                    label=f"model{idx:02d}_gain{lg:.2f}",
-                    vcm=v,
-                    pzt=p,
-                    meta={"model": idx, "loop_gain": lg, "index": (i + 1, j + 1, k + 1)},
-                )
-            )
-    return cases

@@ -27,14 +27,21 @@ from dualservo.design.plants import (
     ModalPlant,
     Mode,
     PlantCase,
-    benchmark_v2_cases,
     discretize,
     nominal_pzt,
     nominal_vcm,
     resonance_inverse,
 )
+from dualservo.design.plantsets import RandomSpread, VariationTable, plant_cases, random_population
 from dualservo.design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
-from dualservo.problem import Problem, ProblemError, RdobSpec
+from dualservo.problem import (
+    NamedPlantSet,
+    Problem,
+    ProblemError,
+    RandomSpreadSpec,
+    RdobSpec,
+    VariationSpec,
+)
 
 __all__ = ["Built", "build"]
 
@@ -102,9 +109,37 @@ def _finite_controller(c: LoopController, name: str) -> None:
         raise ValueError(f"the {name} controller (LQG/LTR, desired dynamics, notches, gain) is not finite")
 
 
+def _table(spec: VariationSpec) -> VariationTable:
+    return VariationTable(tuple(map(tuple, spec.freq_pct)), tuple(map(tuple, spec.damping_pct)),
+                          tuple(map(tuple, spec.gain_pct)),
+                          None if spec.rows is None else tuple((r[0], r[1], r[2]) for r in spec.rows))
+
+
+def _spread(spec: RandomSpreadSpec) -> RandomSpread:
+    def one(v: float | list[float]) -> float | tuple[float, ...]:
+        return tuple(v) if isinstance(v, list) else v
+    return RandomSpread(one(spec.freq_pct), one(spec.damping_pct), one(spec.gain_pct))
+
+
+def _plant_set(problem: Problem, vcm: ModalPlant, pzt: ModalPlant | None) -> tuple[PlantCase, ...]:
+    """The cases of the drive's plant set the problem uses (``plant_set.use``; nominal:
+    the nominal plant at the loop gains asked)."""
+    ps = problem.plant_set
+    named = problem.drive.plant_sets.get(ps.use, NamedPlantSet())
+    gains = ps.loop_gains if ps.loop_gains is not None else named.loop_gains
+    if named.random is not None:
+        rnd = named.random
+        return tuple(random_population(vcm, pzt, count=rnd.count, seed=rnd.seed, vcm_spread=_spread(rnd.vcm),
+                                       pzt_spread=_spread(rnd.pzt), loop_gain_pct=rnd.loop_gain_pct,
+                                       distribution=rnd.distribution))
+    return tuple(plant_cases(vcm, pzt, vcm_table=_table(named.vcm), pzt_table=_table(named.pzt), loop_gains=gains,
+                             pzt_gains=named.pzt_gains))
+
+
 def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float) -> DisturbanceObserver:
     N = spec.period_samples or sectors
-    q0 = zero_phase_lowpass(spec.n0)
+    n0 = spec.q0_order(dt)
+    q0 = zero_phase_lowpass(n0)
     q = q0
     m = relative_degree(nominal)
     if spec.band_hz is not None:
@@ -113,7 +148,7 @@ def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float) 
             spec.band_hz[0],
             spec.band_hz[1],
             dt,
-            max_advance=N - m - spec.n0,
+            max_advance=N - m - n0,
             tol=spec.band_tail_tolerance,
         )
         q = zero_phase_product(q0, bp)
@@ -155,8 +190,8 @@ def _build(problem: Problem) -> Built:
     pv = problem.plant.vcm
     with _section("plant.vcm"):
         vcm_plant = ModalPlant(
-            "double_integrator",
-            pv.kv_m_per_s2_per_A * pv.ky_track_per_m,
+            pv.rigid_body,
+            pv.kv_m_per_s2_per_A * problem.ky_track_per_m,
             _modes(pv.modes),
             pv.mode_numerator,
             pv.input_delay(dt),
@@ -166,12 +201,13 @@ def _build(problem: Problem) -> Built:
     if problem.plant.pzt is not None:
         pp = problem.plant.pzt
         with _section("plant.pzt"):
-            pzt_plant = ModalPlant("static", pp.kp_track_per_V, _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt))
+            pzt_plant = ModalPlant("static" if pp.static_term else "none", pp.kp_track_per_V, _modes(pp.modes),
+                                   pp.mode_numerator, pp.input_delay(dt))
             pzt_zoh = discretize(pzt_plant, dt)
 
     dv = problem.design.vcm
     with _section("design.vcm"):
-        vcm_nominal = nominal_vcm(pv.kv_m_per_s2_per_A, pv.ky_track_per_m, dt, b_convention=dv.nominal_b)
+        vcm_nominal = nominal_vcm(pv.kv_m_per_s2_per_A, problem.ky_track_per_m, dt, b_convention=dv.nominal_b)
         desired = integrator(dt)
         ltr = lqg_ltr(
             design_plant_model(vcm_nominal, desired), mu=dv.ltr.mu, R=dv.ltr.control_weight, form=dv.ltr.form
@@ -221,9 +257,13 @@ def _build(problem: Problem) -> Built:
                 pzt_dob if (dual and c.pzt_rdob) else None,
                 name=c.name,
             )
-    ps = problem.plant_set
-    with _section("plant_set"):
-        cases = tuple(benchmark_v2_cases(vcm_plant, pzt_plant, loop_gains=ps.loop_gains, variations=ps.variations))
+    use = problem.plant_set.use
+    with _section("plant_set" if use == "nominal" else f"drive.plant_sets.{use}"):
+        cases = _plant_set(problem, vcm_plant, pzt_plant)
+    r = problem.redesign
+    if r is not None and r.worst_plants > len(cases):
+        raise ProblemError("", [("redesign.worst_plants", f"{r.worst_plants} plants asked for, the plant set has "
+                                 f"{len(cases)}")])
     return Built(
         problem, dt, vcm_plant, pzt_plant, vcm_zoh, pzt_zoh, vcm_nominal, pzt_nominal, vcm_controller,
         pzt_controller, vcm_dob, pzt_dob, candidates, cases,

@@ -150,6 +150,8 @@ def _describe(s: dict) -> tuple[str, list[str], str | None, bool]:
         return f"array of {item_type}" if item_type else "array", allowed, None, num
     if t == "object":
         values = s.get("additionalProperties")
+        if isinstance(values, dict) and "$ref" in values:
+            return "tables by name", _bounds(s), values["$ref"].rsplit("/", 1)[1], False
         if isinstance(values, dict):
             vt = _describe(values)[0] or "any"
             return f"table of key → {vt}", _bounds(s), None, False
@@ -209,6 +211,8 @@ def _tables(
             sub_model = sub_models[sub]
             sub_text = _doc(sub_model) or text
             sub_path = f"{path}.{key}" if path else key
+            if t == "tables by name":
+                sub_path += ".NAME"
             is_array = t == "array of tables"
             nested += _tables(sub_model, defs[sub], defs, sub_path, is_array, sub_text)
             t = f"{t}, see `{'[[' + sub_path + ']]' if is_array else '[' + sub_path + ']'}`"

@@ -118,6 +118,8 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     doc = {
         "schema": 1,
         "problem": name,
+        "drive": built.problem.drive.name,
+        "track_pitch_nm": built.problem.drive.track_pitch_nm,
         "status": "constraint_failed" if failed else "ok",
         "sample_time_s": built.dt,
         **result,

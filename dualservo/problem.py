@@ -87,6 +87,9 @@ class TimingSpec(_Strict):
 
     rpm: PositiveFloat = Field(7200.0, description="spindle speed [rev/min]")
     sectors: Annotated[int, Field(ge=1, le=MAX_SECTORS)] = Field(220, description="servo sectors per revolution [-]")
+    input_rate_ratio: Annotated[int, Field(ge=1)] = Field(
+        1, description="control-input rate over the PES rate, T_s/T_u [-]; the engine runs single rate (1)"
+    )
     sample_time_s: PositiveFloat | None = Field(
         None, description="PES sample time [s]; default 60/(rpm*sectors)"
     )
@@ -141,10 +144,18 @@ class _DelayedInput(_Strict):
 
 
 class VcmPlantSpec(_DelayedInput):
-    """Full-order VCM model, eq. (1): ``K_V/s^2 + sum of modes``, ``K_V = k_v k_y``."""
+    """Full-order VCM model: eq. (1), ``K_V/s^2 + sum of modes`` with ``K_V = k_v k_y``, or
+    the NSS benchmark's form without the double integrator (its first mode is the
+    low-frequency "rigid-body" mode), any number of modes."""
 
-    kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v [m/(s^2 A)]")
-    ky_track_per_m: PositiveFloat = Field(3.937e6, description="position measurement gain k_y [track/m]")
+    rigid_body: Literal["double_integrator", "none"] = Field(
+        "double_integrator",
+        description="the rigid body as K_V/s^2 (eq. (1)), or none (give it as a low-frequency mode)",
+    )
+    kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v = K_f/m [m/(s^2 A)]")
+    ky_track_per_m: PositiveFloat | None = Field(
+        None, description="position measurement gain k_y [track/m]; default 1/track pitch of [drive]"
+    )
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
     )
@@ -152,9 +163,12 @@ class VcmPlantSpec(_DelayedInput):
 
 
 class PztPlantSpec(_DelayedInput):
-    """Full-order PZT model, eq. (2): ``K_p + sum of modes``."""
+    """Full-order PZT model, eq. (2): ``K_p + sum of modes``, the static term optional."""
 
-    kp_track_per_V: PositiveFloat = Field(description="static gain K_p [track/V]")
+    kp_track_per_V: PositiveFloat = Field(
+        description="gain K_p [track/V]: the static term, and the K of the k_g mode numerators"
+    )
+    static_term: bool = Field(True, description="the feedthrough K_p of eq. (2); false: the modes alone")
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
     )
@@ -168,12 +182,71 @@ class PlantSpec(_Strict):
     pzt: PztPlantSpec | None = None
 
 
-class PlantSetSpec(_Strict):
-    """Which plants every candidate is judged on (the benchmark's Ver.2 set by default)."""
+class VariationSpec(_Strict):
+    """Percent changes of one actuator's modes (the benchmark's variation tables): sets of
+    one value a mode, and the rows that combine them (``design.plantsets.VariationTable``)."""
 
-    variations: Literal["ver2", "nominal"] = Field("ver2", description="NSS Ver.2 18-plant set, or nominal only")
+    freq_pct: list[list[float]] = Field(default_factory=list, description="sets of frequency changes, one a mode [%]")
+    damping_pct: list[list[float]] = Field(default_factory=list, description="sets of damping changes, one a mode [%]")
+    gain_pct: list[list[float]] = Field(default_factory=list, description="sets of modal-gain changes, one a mode [%]")
+    rows: list[Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=3, max_length=3)]] | None = Field(
+        None, description="1-based (frequency, damping, gain) set of each variant [-]; default every combination, "
+        "frequency outermost"
+    )
+
+
+class RandomSpreadSpec(_Strict):
+    """The spread of an actuator's random variation: standard deviation (normal) or
+    half-width (uniform) of each percent change, one value for all modes or one a mode."""
+
+    freq_pct: NonNegFloat | list[NonNegFloat] = Field(0.0, description="frequency spread [%]")
+    damping_pct: NonNegFloat | list[NonNegFloat] = Field(0.0, description="damping spread [%]")
+    gain_pct: NonNegFloat | list[NonNegFloat] = Field(0.0, description="modal-gain spread [%]")
+
+
+class RandomSetSpec(_Strict):
+    """A random population: the nominal plant and ``count - 1`` draws (``design.plantsets.random_population``)."""
+
+    count: Annotated[int, Field(ge=1, le=100_000)] = Field(description="cases, the nominal first [-]")
+    seed: Annotated[int, Field(ge=0)] = Field(description="seed of numpy.random.default_rng [-]")
+    distribution: Literal["normal", "uniform"] = Field("normal", description="distribution of every percent change")
+    vcm: RandomSpreadSpec = Field(default_factory=RandomSpreadSpec)
+    pzt: RandomSpreadSpec = Field(default_factory=RandomSpreadSpec)
+    loop_gain_pct: NonNegFloat = Field(0.0, description="spread of a common loop gain [%]")
+
+
+class NamedPlantSet(_Strict):
+    """A plant set of a drive: variation tables per actuator and gains, or a random population."""
+
+    description: str = Field("", description="free text, with the source of the numbers")
+    vcm: VariationSpec = Field(default_factory=VariationSpec)
+    pzt: VariationSpec = Field(default_factory=VariationSpec)
     loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
-        [1.0, 1.1, 0.9], description="loop-gain multipliers [-]"
+        [1.0], description="loop-gain multipliers on both actuators, the first 1 [-]"
+    )
+    pzt_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
+        [1.0], description="gain multipliers on the PZT alone, the first 1 [-]"
+    )
+    random: RandomSetSpec | None = Field(None, description="a random population instead of the tables")
+
+
+class DriveSpec(_Strict):
+    """The drive a problem is about (problems/drives/*.toml): its name, track pitch and plant sets."""
+
+    name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field("unnamed", description="drive name, [a-z0-9_]+")
+    description: str = Field("", description="free text, with the sources of the numbers")
+    track_pitch_nm: PositiveFloat = Field(254.0, description="track pitch [nm]; %TP and k_y derive from it")
+    plant_sets: dict[str, NamedPlantSet] = Field(
+        default_factory=dict, description="named plant sets the problems choose from with plant_set.use"
+    )
+
+
+class PlantSetSpec(_Strict):
+    """Which plants every candidate is judged on: one of the drive's plant sets, or nominal."""
+
+    use: str = Field("nominal", description="a name under [drive.plant_sets], or 'nominal' (the nominal plant)")
+    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] | None = Field(
+        None, description="loop-gain multipliers [-] in place of the set's"
     )
 
 
@@ -238,8 +311,12 @@ class RdobSpec(_Strict):
     period_samples: Annotated[int, Field(ge=1, le=MAX_SECTORS)] | None = Field(
         None, description="disturbance period N [samples]; default the servo sectors"
     )
-    n0: Annotated[int, Field(ge=0, le=MAX_SECTORS)] = Field(
-        description="order of the zero-phase low-pass q0, eq. (37) [-]; its n0 forward steps come out of the period"
+    n0: Annotated[int, Field(ge=0, le=MAX_SECTORS)] | None = Field(
+        None, description="order of the zero-phase low-pass q0, eq. (37) [-]; its n0 forward steps come out of the "
+        "period; or give cutoff_hz"
+    )
+    cutoff_hz: PositiveFloat | None = Field(
+        None, description="-3 dB frequency of q0 [Hz], below Nyquist: n0 the nearest order that gives it; or give n0"
     )
     band_hz: Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)] | None = Field(
         None, description="zero-phase Butterworth band-pass edges, eq. (38) [Hz]"
@@ -253,7 +330,18 @@ class RdobSpec(_Strict):
     def _band(self) -> RdobSpec:
         if self.band_hz is not None and not self.band_hz[0] < self.band_hz[1]:
             raise ValueError("band_hz: the low edge must be below the high edge")
+        if (self.n0 is None) == (self.cutoff_hz is None):
+            raise ValueError("give q0 once: n0 (its order) or cutoff_hz (its -3 dB frequency)")
         return self
+
+    def q0_order(self, dt: float) -> int:
+        """``n0`` of eq. (37): as given, or the nearest order whose ``|q0| = cos(pi f T)^(2 n0)``
+        is ``1/sqrt(2)`` at ``cutoff_hz`` (at least 1)."""
+        if self.n0 is not None:
+            return self.n0
+        assert self.cutoff_hz is not None  # the validator asks for one of the two
+        c = math.cos(math.pi * self.cutoff_hz * dt)
+        return max(1, round(math.log(0.5 ** 0.5) / (2 * math.log(c))))
 
 
 class DesignSpec(_Strict):
@@ -284,9 +372,24 @@ class ValidationSpec(_Strict):
     force_sigma_A: NonNegFloat = Field(1.0e-4, description="force disturbance sigma at the input rate [A]")
     flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the nine flutter amplitudes [-]")
     rro_scale: NonNegFloat = Field(1.0, description="multiplier on the RRO sinusoids and sequence [-]")
-    stroke_limit_track: PositiveFloat = Field(0.197, description="PZT stroke limit (50 nm at 254 nm pitch) [track]")
+    stroke_limit_track: PositiveFloat | None = Field(
+        None, description="PZT stroke limit [track]; or give stroke_limit_nm (neither: 50 nm)"
+    )
+    stroke_limit_nm: PositiveFloat | None = Field(
+        None, description="PZT stroke limit [nm], in tracks of the drive's pitch; or give stroke_limit_track"
+    )
+    report_claims: bool = Field(
+        False, description="check the seed report's section-5 claims (its own configurations only)"
+    )
     saturate: bool = Field(True, description="saturate the PZT drive at the stroke limit")
     spectrum_max_hz: PositiveFloat = Field(2000.0, description="upper end of the PES spectra in the report [Hz]")
+
+
+class RedesignTargets(_Strict):
+    """Figures against the baseline that the report says were met or not (not constraints)."""
+
+    worst_pes_3sigma_ratio: PositiveFloat = Field(description="worst-case PES3σ over the baseline's [-]")
+    rpe_pp_ratio: PositiveFloat = Field(description="nominal RPEpp over the baseline's [-]")
 
 
 class RedesignSpec(_Strict):
@@ -308,9 +411,12 @@ class RedesignSpec(_Strict):
         "mean over the nominal and the worst_plants plants (exact (30) on each), or the largest |S| at the "
         "harmonics [-]",
     )
-    worst_plants: Annotated[int, Field(ge=1, le=54)] = Field(
-        6, description="how many plants of the set, those worst for the baseline, the robust objective "
-        "pes_variance_worst averages and the convex problem's peak_sensitivity_db also covers [-]"
+    worst_plants: Annotated[int, Field(ge=1)] = Field(
+        6, description="how many plants of the set (at most its size), those worst for the baseline, the robust "
+        "objective pes_variance_worst averages and the convex problem's peak_sensitivity_db also covers [-]"
+    )
+    targets: RedesignTargets | None = Field(
+        None, description="figures against the baseline reported as met or not; none by default"
     )
     vcm_half_taps: Annotated[int, Field(ge=1, le=200)] = Field(
         24, description="K of the VCM-loop FIR numerator: 2K+1 taps, K forward steps borrowed [samples]"
@@ -386,6 +492,7 @@ class Problem(_Strict):
     title: str = Field(description="one line")
     kind: Literal["seed_reproduction", "validation", "redesign"] = Field(description="what the problem does")
     description: str = Field("", description="free text")
+    drive: DriveSpec = Field(default_factory=DriveSpec)
     timing: TimingSpec = Field(default_factory=TimingSpec)
     plant: PlantSpec = Field(default_factory=PlantSpec)
     plant_set: PlantSetSpec = Field(default_factory=PlantSetSpec)
@@ -403,6 +510,27 @@ class Problem(_Strict):
     assumptions: list[Assumption] = Field(default_factory=list, description="every reconstruction, with its reason")
 
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True, populate_by_name=True)
+
+    @property
+    def ky_track_per_m(self) -> float:
+        """``k_y`` [track/m]: as given, or 1 / the drive's track pitch."""
+        ky = self.plant.vcm.ky_track_per_m
+        return 1e9 / self.drive.track_pitch_nm if ky is None else ky
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stroke_in_track(cls, data: object) -> object:
+        """``validation.stroke_limit_nm`` (default 50 nm) as ``stroke_limit_track`` in the
+        drive's pitch, so that every layer below reads one limit in track."""
+        if not isinstance(data, dict) or not isinstance(data.get("validation"), dict):
+            return data
+        v = data["validation"]
+        drive = data.get("drive") if isinstance(data.get("drive"), dict) else {}
+        pitch, nm = drive.get("track_pitch_nm", 254.0), v.get("stroke_limit_nm", 50.0)
+        if "stroke_limit_track" in v or not all(isinstance(x, (int, float)) and x > 0 for x in (pitch, nm)):
+            return data  # given in track (both given: an error below), or a bad value the fields report
+        rest = {k: x for k, x in v.items() if k != "stroke_limit_nm"}
+        return {**data, "validation": {**rest, "stroke_limit_track": float(nm) / float(pitch)}}
 
     @model_validator(mode="after")
     def _consistency(self) -> Problem:
@@ -439,6 +567,23 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
     errors: list[tuple[str, str]] = []
     dt = p.timing.dt
     nyq = 0.5 / dt
+    if p.timing.input_rate_ratio != 1:
+        errors.append(("timing.input_rate_ratio", f"{p.timing.input_rate_ratio}: the engine runs the control input at "
+                       "the PES rate only (1); multirate input is not supported yet"))
+    if p.plant_set.use != "nominal" and p.plant_set.use not in p.drive.plant_sets:
+        names = ", ".join(["nominal", *p.drive.plant_sets]) or "nominal"
+        errors.append(("plant_set.use", f"no plant set {p.plant_set.use!r} in [drive.plant_sets]; "
+                       f"the drive has {names}"))
+    ky = p.plant.vcm.ky_track_per_m
+    if ky is not None and abs(ky * p.drive.track_pitch_nm * 1e-9 - 1) > 1e-3:
+        errors.append(("plant.vcm.ky_track_per_m", f"{ky:g} track/m is not 1/track pitch "
+                       f"({1e9 / p.drive.track_pitch_nm:g} track/m at {p.drive.track_pitch_nm:g} nm) to 0.1 %"))
+    if p.validation is not None and p.validation.stroke_limit_track is not None \
+            and p.validation.stroke_limit_nm is not None:
+        errors.append(("validation", "give the stroke limit once: stroke_limit_track or stroke_limit_nm"))
+    for name, rdob in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
+        if rdob is not None and rdob.cutoff_hz is not None and rdob.cutoff_hz >= nyq:
+            errors.append((f"{name}.cutoff_hz", f"{rdob.cutoff_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
     for c in p.candidates:
         if c.stages == "dual" and (p.design.pzt is None or p.plant.pzt is None):
             errors.append((f"candidates.{c.name}", "a dual-stage candidate needs [design.pzt] and [plant.pzt]"))

@@ -149,7 +149,8 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         "convex": [_step_record(s) for s in steps],
         "refined": [_refine_record(x) for x in refinements],
         "grid_points": int(data.f.size),
-        "targets": baseline_ratios(judged.candidates, base_name),
+        "targets": [] if p.redesign.targets is None else baseline_ratios(
+            judged.candidates, base_name, **p.redesign.targets.model_dump()),
         # as stated (the convex problems solve them backed off)
         "limits": dict(problem_limits(p).items()),
     }

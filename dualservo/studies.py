@@ -111,7 +111,7 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
         p.title, p.description, judged.evals, built.baseline_name, constraints=judged.constraints,
         margins={k: m.as_dict() for k, m in judged.margins.items()}, spectrum_max_hz=spec.spectrum_max_hz,
         figure_set="rro" if set(spec.sources) == {"rro"} else "all", timings=timings,
-        stroke_limit_track=spec.stroke_limit_track, seed_claims=True,
+        stroke_limit_track=spec.stroke_limit_track, seed_claims=spec.report_claims,
     )
     result = simulated_result(built, designs, judged, timings, jobs=jobs)
     return KindResult(result, html_text, summary_rows(judged.candidates), designs)

@@ -8,14 +8,13 @@ from dualservo.design.lti import freqresp
 from dualservo.design.plants import (
     ModalPlant,
     Mode,
-    benchmark_v2_cases,
     discretize,
     nominal_pzt,
     nominal_vcm,
     rpm_sample_time,
 )
 
-from .conftest import DT, KV, KY
+from .conftest import DT, KV, KY, ROOT
 
 
 def test_sample_time_from_rpm_and_sectors():
@@ -80,15 +79,18 @@ def test_fractional_delay_matches_fine_simulation(fraction):
 
 
 def test_benchmark_v2_set_has_54_cases_and_the_table_entries():
-    vcm = ModalPlant("double_integrator", KV * KY, tuple(Mode(f, z, g) for f, z, g in (
-        (4100, 0.03, -1.0), (5000, 0.01, 0.3), (7000, 0.01, -1.0), (12300, 0.005, 1.0), (16400, 0.005, -1.0))), "k_g")
-    cases = benchmark_v2_cases(vcm, None)
+    # the Ver.2 set as data (problems/drives/seed_report.toml), through the seed problems' build
+    from dualservo.build import build
+    from dualservo.problem import load_problem
+
+    b = build(load_problem(ROOT / "problems" / "seed_cases.toml"))
+    vcm, cases = b.vcm_plant, b.cases
     assert len(cases) == 54
-    assert cases[0].vcm == vcm
+    assert cases[0].vcm == vcm and cases[0].label == "model01_gain1.00"
     # hdd_plantparam_v2: row 18 = [fn 3, zeta 3, gain 2]: -5 % on 4100 Hz, +100 % damping on 7000 Hz,
     # -200 % gain on the 5000 Hz mode, +20 % on 4100 Hz.
     m18 = cases[17].vcm.modes
-    assert cases[17].meta["index"] == (3, 3, 2)
+    assert cases[17].label == "model18_gain1.00"
     assert m18[0].freq_hz == pytest.approx(4100 * 0.95)
     assert m18[2].damping == pytest.approx(0.02)
     assert m18[1].gain == pytest.approx(-0.3)

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
+from dualservo.design.grids import sensitivity_grid
 from dualservo.validation import plots
-from dualservo.validation.reproduction import sensitivity_grid
 
 from .conftest import DT
 

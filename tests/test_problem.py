@@ -1,16 +1,15 @@
 """Problem files: every kind of bad input is one `error: FILE: KEY: reason` line."""
 
 import copy
-import tomllib
 from pathlib import Path
 
 import pytest
 
 from dualservo.build import build
-from dualservo.problem import ProblemError, load_problem, parse_problem
+from dualservo.problem import ProblemError, load_problem, parse_problem, read_problem_data
 
 ROOT = Path(__file__).resolve().parents[1]
-SEED = tomllib.loads((ROOT / "problems" / "seed_reproduction.toml").read_text())
+SEED = read_problem_data(ROOT / "problems" / "seed_reproduction.toml")
 
 
 def _with(path: str, value):

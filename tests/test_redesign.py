@@ -26,7 +26,7 @@ def _small(loops=("vcm",), **redesign) -> object:
     """redesign_vcm_q on the nominal plant with a coarse grid (fast)."""
     path = ROOT / "problems" / "redesign_vcm_q.toml"
     data = read_problem_data(path)
-    data["plant_set"] = {"variations": "nominal", "loop_gains": [1.0]}
+    data["plant_set"] = {"use": "nominal", "loop_gains": [1.0]}
     data["redesign"].update({"loops": list(loops), "grid_log_points": 300, "grid_points_per_harmonic": 3,
                              "vcm_half_taps": 12, "pzt_half_taps": 20, **redesign})
     data["validation"]["revolutions"] = 10
@@ -192,7 +192,7 @@ def test_robust_objective_does_not_worsen_the_worst_plants():
     # worst for the baseline; the optimum is no worse there than the baseline's q0.
     path = ROOT / "problems" / "redesign_vcm_q.toml"
     data = read_problem_data(path)
-    data["plant_set"] = {"variations": "ver2", "loop_gains": [1.0]}
+    data["plant_set"] = {"use": "ver2", "loop_gains": [1.0]}
     data["redesign"].update({"grid_log_points": 300, "grid_points_per_harmonic": 3, "vcm_half_taps": 12,
                              "objective": "pes_variance_worst", "worst_plants": 3})
     data["validation"]["revolutions"] = 10
@@ -211,7 +211,7 @@ def test_an_exact_pass_is_a_majorise_minimise_step(objective):
     # The robust case runs on plants at gain 1.1, where |1 + beta h| moves the most.
     path = ROOT / "problems" / "redesign_vcm_q.toml"
     data = read_problem_data(path)
-    data["plant_set"] = {"variations": "ver2", "loop_gains": [1.1]}
+    data["plant_set"] = {"use": "ver2", "loop_gains": [1.1]}
     data["redesign"].update({"grid_log_points": 300, "grid_points_per_harmonic": 3, "vcm_half_taps": 12,
                              "objective": objective, "worst_plants": 2})
     data["validation"]["revolutions"] = 10

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_extra_seeds_are_simulated_and_reported(tmp_path):
     path = ROOT / "problems" / "seed_cases.toml"
     data = read_problem_data(path)
-    data["plant_set"] = {"variations": "nominal", "loop_gains": [1.0, 1.1]}
+    data["plant_set"] = {"use": "nominal", "loop_gains": [1.0, 1.1]}
     data["validation"].update({"revolutions": 8, "extra_seeds": [11, 12]})
     data["candidates"] = [c for c in data["candidates"] if c["name"] in ("dual_stage", "dual_stage_rdob")]
     p = tmp_path / "sweep.toml"

@@ -181,11 +181,13 @@ def summary_rows(candidates: list[dict]) -> list[dict]:
              "constraints_held": all(x["satisfied"] for x in c["constraints"])} for c in candidates]
 
 
-def baseline_ratios(candidates: list[dict], baseline: str, *, pes_target: float = 0.9,
-                    rpe_target: float = 1.0) -> list[dict]:
+def baseline_ratios(candidates: list[dict], baseline: str, *, worst_pes_3sigma_ratio: float,
+                    rpe_pp_ratio: float) -> list[dict]:
     """Each candidate's worst-case PES3σ and nominal RPEpp against the baseline's, with
-    targets (measured figures, not constraints); a candidate unstable on some plant
-    meets none (a worst case over the stable plants only is no worst case)."""
+    the targets ``worst_pes_3sigma_ratio`` and ``rpe_pp_ratio`` [-] (measured figures, not
+    constraints); a candidate unstable on some plant meets none (a worst case over the
+    stable plants only is no worst case)."""
+    pes_target, rpe_target = worst_pes_3sigma_ratio, rpe_pp_ratio
     base = next(c for c in candidates if c["name"] == baseline)
     out = []
     for c in candidates:

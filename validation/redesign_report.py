@@ -102,7 +102,9 @@ def redesign_sections(data: RedesignData, settings: RedesignSettings, designs: d
         rows = [[t["candidate"], t["worst_pes_3sigma_ratio"], "yes" if t["met_pes"] else "no", t["rpe_pp_ratio"],
                  "yes" if t["met_rpe"] else "no"] for t in record["targets"]]
         if rows:
-            page.heading("Against the baseline (targets: worst-case PES3σ ≤ 0.9 ×, RPEpp ≤ 1 ×)")
-            page.table(["candidate", "worst PES3σ / baseline", "≤ 0.9", "RPEpp / baseline", "≤ 1"], rows)
+            t0 = record["targets"][0]
+            page.heading(f"Against the baseline (targets: worst-case PES3σ ≤ {t0['worst_pes_3sigma_target']:g} ×, "
+                         f"RPEpp ≤ {t0['rpe_pp_target']:g} ×)")
+            page.table(["candidate", "worst PES3σ / baseline", "met", "RPEpp / baseline", "met"], rows)
 
     return [sensitivity, filters, solver, accounting, bound]
