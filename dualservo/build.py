@@ -261,7 +261,7 @@ def _build(problem: Problem) -> Built:
     with _section("plant_set" if use == "nominal" else f"drive.plant_sets.{use}"):
         cases = _plant_set(problem, vcm_plant, pzt_plant)
     r = problem.redesign
-    if r is not None and r.worst_plants > len(cases):
+    if r is not None and "worst_plants" in r.model_fields_set and r.worst_plants > len(cases):
         raise ProblemError("", [("redesign.worst_plants", f"{r.worst_plants} plants asked for, the plant set has "
                                  f"{len(cases)}")])
     return Built(

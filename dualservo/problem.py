@@ -462,6 +462,23 @@ class RedesignSpec(_Strict):
     )
 
 
+class PublishedFigure(_Strict):
+    """A published figure to set beside one of ours: its source, what it measured, and
+    which of our candidates and metric it compares with."""
+
+    source: str = Field(description="the publication (authors, venue, year, table or figure)")
+    configuration: str = Field(description="the published controller, in the publication's words")
+    metric: Literal["nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct"] = Field(
+        description="the metric, as result.json names it [%TP]"
+    )
+    value: float = Field(description="the published value [%TP]")
+    candidate: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="our candidate it compares with")
+    where: Literal["nominal", "worst_case"] = Field(
+        "nominal", description="our figure on the nominal plant or the worst case"
+    )
+    differences: str = Field("", description="how the set-ups differ (controller rate, disturbances, protocol)")
+
+
 class ConstraintSpec(_Strict):
     """A constraint every candidate must satisfy (CONTRACT names)."""
 
@@ -508,6 +525,9 @@ class Problem(_Strict):
         description="seed_reproduction: dotted keys and the report's literal values, for the as-written comparison",
     )
     assumptions: list[Assumption] = Field(default_factory=list, description="every reconstruction, with its reason")
+    published: list[PublishedFigure] = Field(
+        default_factory=list, description="published figures set beside ours in the report and result.json"
+    )
 
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True, populate_by_name=True)
 
@@ -547,6 +567,9 @@ class Problem(_Strict):
             raise ValueError("candidates with source 'convex' or 'refined' need kind = 'redesign'")
         if len(set(c.name for c in self.constraints)) != len(self.constraints):
             raise ValueError("each constraint name may appear once")
+        for i, fig in enumerate(self.published):
+            if fig.candidate not in names:
+                raise ValueError(f"published[{i}].candidate: no candidate {fig.candidate!r} (candidates: {names})")
         return self
 
 

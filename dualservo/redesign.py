@@ -35,7 +35,13 @@ from dualservo.problem import Problem, ProblemError
 from dualservo.studies import KindResult, judge_candidates, simulated_result
 from dualservo.validation.bounds import nrro_h2_limit
 from dualservo.validation.cache import RunCache
-from dualservo.validation.judge import baseline_ratios, bode_integral, frequency_checks, summary_rows
+from dualservo.validation.judge import (
+    baseline_ratios,
+    bode_integral,
+    frequency_checks,
+    published_comparison,
+    summary_rows,
+)
 from dualservo.validation.redesign_report import redesign_sections
 from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 from dualservo.validation.stability import design_digest
@@ -155,15 +161,19 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         "limits": dict(problem_limits(p).items()),
     }
     nrpe = {c["name"]: c["metrics"]["nrpe_3sigma_pct"] for c in judged.candidates}
+    published = published_comparison(p.published, judged.candidates)
     sections = redesign_sections(data, settings, designs, base_name, bode, h2, record, nrpe)
     html_text = render_validation_report(
         p.title, p.description, judged.evals, base_name, constraints=judged.constraints,
         margins={k: m.as_dict() for k, m in judged.margins.items()}, spectrum_max_hz=p.validation.spectrum_max_hz,
         figure_set="all", timings=timings, stroke_limit_track=p.validation.stroke_limit_track, extra_sections=sections,
+        published=published,
     )
     result = simulated_result(built, designs, judged, timings, jobs=jobs)
     result["bounds"] = {"nrpe_3sigma_pct": h2.three_sigma_pct}
     result["redesign"] = record
+    if published:
+        result["published"] = published
     return KindResult(result, html_text, summary_rows(judged.candidates), designs)
 
 

@@ -21,6 +21,7 @@ from dualservo.validation.judge import (
     candidate_constraints,
     candidate_margins,
     candidate_record,
+    published_comparison,
     summary_rows,
 )
 from dualservo.validation.seed_report import render_seed_report
@@ -106,14 +107,17 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
     designs = dict(built.candidates)
     judged = judge_candidates(built, designs, timings, jobs=jobs, progress=progress, cache=cache)
     timings["design"] = timings["margins"]
+    published = published_comparison(p.published, judged.candidates)
     spec = p.validation
     html_text = render_validation_report(
         p.title, p.description, judged.evals, built.baseline_name, constraints=judged.constraints,
         margins={k: m.as_dict() for k, m in judged.margins.items()}, spectrum_max_hz=spec.spectrum_max_hz,
         figure_set="rro" if set(spec.sources) == {"rro"} else "all", timings=timings,
-        stroke_limit_track=spec.stroke_limit_track, seed_claims=spec.report_claims,
+        stroke_limit_track=spec.stroke_limit_track, seed_claims=spec.report_claims, published=published,
     )
     result = simulated_result(built, designs, judged, timings, jobs=jobs)
+    if published:
+        result["published"] = published
     return KindResult(result, html_text, summary_rows(judged.candidates), designs)
 
 

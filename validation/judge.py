@@ -30,6 +30,7 @@ __all__ = [
     "candidate_constraints",
     "candidate_record",
     "summary_rows",
+    "published_comparison",
     "baseline_ratios",
 ]
 
@@ -172,6 +173,21 @@ def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: Loo
         "constraints": constraints,
         "unstable_cases": ev.unstable_cases,
     }
+
+
+def published_comparison(published: Sequence, candidates: list[dict]) -> list[dict]:
+    """Each published figure beside ours: ``published`` items have ``source``,
+    ``configuration``, ``metric``, ``value``, ``candidate``, ``where`` (``"nominal"`` or
+    ``"worst_case"``) and ``differences``; ``ours`` is None where not measured."""
+    by_name = {c["name"]: c for c in candidates}
+    out = []
+    for fig in published:
+        c = by_name[fig.candidate]
+        ours = c["metrics" if fig.where == "nominal" else "worst_case"].get(fig.metric)
+        out.append({"source": fig.source, "configuration": fig.configuration, "metric": fig.metric,
+                    "published": fig.value, "candidate": fig.candidate, "where": fig.where, "ours": ours,
+                    "ratio": None if ours is None else ours / fig.value, "differences": fig.differences})
+    return out
 
 
 def summary_rows(candidates: list[dict]) -> list[dict]:

@@ -85,6 +85,7 @@ def render_validation_report(
     timings: dict,
     stroke_limit_track: float,
     seed_claims: bool = False,
+    published: Sequence[dict] = (),
     extra_sections: Sequence[Callable[[Page], None]] = (),
 ) -> str:
     """report.html of a problem that simulates its candidates.
@@ -108,6 +109,14 @@ def render_validation_report(
     page.table(["candidate"] + [_LABELS[k] for k in METRIC_KEYS], _metric_rows(evals, "nominal"))
     page.heading("Worst case over the plant set")
     page.table(["candidate"] + [_LABELS[k] for k in METRIC_KEYS], _metric_rows(evals, "worst"))
+
+    if published:
+        page.heading("Published figures beside ours")
+        page.table(["publication", "their controller", "metric", "published [%TP]", "ours", "our figure [%TP]",
+                    "ours / published", "set-up differences"],
+                   [[html.escape(x["source"]), html.escape(x["configuration"]), x["metric"], x["published"],
+                     f"{x['candidate']} ({x['where'].replace('_', ' ')})", x["ours"], x["ratio"],
+                     html.escape(x["differences"])] for x in published], left=2)
 
     page.heading("Margins on the nominal plant (RDOBs in the controllers)")
     rows = []
