@@ -20,7 +20,7 @@ from design.rdob import DisturbanceObserver
 from validation._kernels import simulate_chunks
 from validation.disturbances import Disturbances
 
-__all__ = ["SimulationResult", "simulate", "skip_samples"]
+__all__ = ["SimulationResult", "pzt_voltage_limit", "simulate", "skip_samples"]
 
 LANES = 4  # cases a chunk is padded to a multiple of (one AVX2 vector of doubles)
 
@@ -105,6 +105,24 @@ def _pzt(case: PlantCase) -> ModalPlant:
     return case.pzt
 
 
+def pzt_voltage_limit(case: PlantCase, stroke_limit_track: float) -> float:
+    """The PZT drive-voltage limit [V] that holds ``case``'s PZT to ``stroke_limit_track``
+    [track] at its static gain with loop gain 1: ``stroke_limit / |G_pzt(0)|``.
+
+    One limit for a whole plant set (the amplifier's, set on the nominal plant): a
+    case with a larger PZT gain reaches a larger stroke at the same voltage.
+
+    Returns
+    -------
+    float
+        The limit [V]; ``inf`` when ``stroke_limit_track`` is infinite.
+    """
+    if not np.isfinite(stroke_limit_track):
+        return float("inf")
+    dc = float(abs(replace(_pzt(case), loop_gain=1.0).response_s(np.array([1e-9]))[0]))
+    return stroke_limit_track / dc
+
+
 def simulate(
     design: DualStageDesign,
     cases: list[PlantCase],
@@ -115,6 +133,7 @@ def simulate(
     saturate: bool = True,
     record: int = 1,
     chunks: int = 2,
+    limit_case: PlantCase | None = None,
 ) -> SimulationResult:
     """Simulate ``design`` on every case with the same disturbance realisation.
 
@@ -129,6 +148,16 @@ def simulate(
         False leaves the PZT unsaturated (samples beyond the limit are still counted).
     record : int
         How many leading cases to record sample by sample (PES, PZT, inputs).
+    chunks : int
+        Contiguous chunks of cases, one thread each (the kernel releases the GIL).
+    limit_case : PlantCase, optional
+        The case whose PZT sets the voltage limit (:func:`pzt_voltage_limit`); default
+        ``cases[0]``. A call on a subset of a set passes the set's nominal case, so that
+        every case sees the limit it sees when the whole set is simulated at once.
+
+    Every case runs in its own vector lane on the same disturbance realisation: a
+    case's result does not depend on which other cases share the call, nor on
+    ``chunks`` (``tests/test_population.py`` checks it bit for bit).
     """
     dt = dist.dt
     nc = len(cases)
@@ -143,8 +172,7 @@ def simulate(
     if has_pzt:
         pm = [discretize(_pzt(c), dt) for c in run_cases]
         pzt_plants = _stack(pm)
-        dc = float(abs(replace(_pzt(cases[0]), loop_gain=1.0).response_s(np.array([1e-9]))[0]))
-        u_lim = stroke_limit_track / dc if np.isfinite(stroke_limit_track) else np.inf
+        u_lim = pzt_voltage_limit(cases[0] if limit_case is None else limit_case, stroke_limit_track)
     else:
         zero = np.zeros((1, len(run_cases)))
         pzt_plants = (np.zeros(2, np.int64), np.zeros(0, np.int64), np.zeros((0, len(run_cases))), zero, zero)
