@@ -1,6 +1,12 @@
 """Judge every candidate of a problem on every plant of its set with one disturbance
 realisation: closed-loop stability, time simulation, benchmark metrics, PES spectra,
-constraints."""
+constraints.
+
+A large set (a random population) is simulated in shards of cases, one joblib task
+each, so that a Dask executor (:mod:`dualservo.executor`) runs them on its workers and
+the local executor in processes; every shard sees the same disturbance realisation, and
+the merged result is the one-call result bit for bit.
+"""
 
 from __future__ import annotations
 
@@ -19,8 +25,13 @@ from validation.engine import SimulationResult, simulate
 from validation.metrics import PesMetrics, case_metrics, worst_case
 from validation.stability import CaseStability, stability_sweep
 
-__all__ = ["CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra", "seed_sweep",
-           "seed_sweep_record"]
+__all__ = ["SHARD_CASES", "CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra",
+           "seed_sweep", "seed_sweep_record", "simulate_in_shards"]
+
+# Cases per simulation shard: the problems in problems/ (54 cases at most) stay one
+# compiled call as before; a 1000-case population makes four shards. A multiple of
+# the kernel's vector lanes times its two chunks, so that no shard is padded.
+SHARD_CASES = 256
 
 
 @dataclass(frozen=True)
@@ -97,6 +108,105 @@ def pes_spectra(pes: np.ndarray, dt: float, period: int, *, blocks: int = 64) ->
     return Spectra(f, amp(pes[: R * period]), amp(rpe), amp(nrpe))
 
 
+def _simulate_shard(design: DualStageDesign, cases: list[PlantCase], limit_case: PlantCase, force_A: np.ndarray,
+                    output_track: np.ndarray, noise_track: np.ndarray, flutter_track: np.ndarray,
+                    rro_track: np.ndarray, dt: float, *, period: int, stroke_limit_track: float, saturate: bool,
+                    record: int, chunks: int) -> SimulationResult:
+    """One shard: :func:`validation.engine.simulate` on ``cases`` with the set's voltage
+    limit (from ``limit_case``). The disturbance arrays come as arguments of their own,
+    not inside :class:`Disturbances`, so that joblib ships them once per call: as
+    memory maps to local processes, scattered once to a Dask cluster's workers."""
+    dist = Disturbances(force_A, output_track, noise_track, flutter_track, rro_track, dt)
+    with threadpool_limits(1):
+        return simulate(design, cases, dist, period=period, stroke_limit_track=stroke_limit_track, saturate=saturate,
+                        record=record, chunks=chunks, limit_case=limit_case)
+
+
+def _merge_shards(parts: list[SimulationResult]) -> SimulationResult:
+    """The shards' results side by side in case order; the traces are the first shard's."""
+    first = parts[0]
+    return SimulationResult(
+        tuple(label for p in parts for label in p.labels),
+        np.concatenate([p.sector_sum for p in parts], axis=1),
+        np.concatenate([p.sector_sq for p in parts], axis=1),
+        np.concatenate([p.stats for p in parts], axis=1),
+        first.revolutions, first.recorded, first.u_limit_V, first.dt,
+    )
+
+
+def simulate_in_shards(
+    design: DualStageDesign,
+    cases: list[PlantCase] | tuple[PlantCase, ...],
+    dist: Disturbances,
+    *,
+    period: int,
+    stroke_limit_track: float = np.inf,
+    saturate: bool = True,
+    record: int = 1,
+    shard_cases: int = SHARD_CASES,
+    jobs: int = 1,
+) -> SimulationResult:
+    """:func:`validation.engine.simulate` on every case, in shards of ``shard_cases``
+    consecutive cases, each one joblib task.
+
+    With ``jobs > 1`` the shards go to ``joblib.Parallel`` (local processes, or the
+    workers of a Dask executor), each on one thread; with ``jobs = 1`` they run here one
+    after the other. A set of at most ``shard_cases`` cases is one call on two threads,
+    as :func:`evaluate_candidate` always simulated.
+
+    Every shard sees the same disturbance realisation ``dist`` and the voltage limit
+    of ``cases[0]`` (:func:`validation.engine.pzt_voltage_limit`), and a case's result
+    does not depend on the other cases of its call: the merged result equals the
+    one-call result bit for bit (on workers of the same instruction set; numba compiles
+    for the host's).
+
+    Parameters
+    ----------
+    cases : sequence of PlantCase
+        The cases, nominal first; the result keeps their order.
+    dist : Disturbances
+        One realisation, ``dist.n`` samples at the PES sample time ``dist.dt`` [s].
+    period : int
+        Sectors per revolution ``N``.
+    stroke_limit_track : float
+        PZT stroke limit [track].
+    saturate : bool
+        False leaves the PZT unsaturated.
+    record : int
+        Leading cases recorded sample by sample (in the first shard).
+    shard_cases : int
+        Cases per shard (>= 1).
+    jobs : int
+        Parallel joblib workers for the shards.
+
+    Raises
+    ------
+    ValueError
+        ``shard_cases < 1`` or an empty set.
+    """
+    cases = list(cases)
+    if shard_cases < 1:
+        raise ValueError(f"shard_cases must be >= 1, got {shard_cases}")
+    if not cases:
+        raise ValueError("no cases to simulate")
+    if len(cases) <= shard_cases:
+        return simulate(design, cases, dist, period=period, stroke_limit_track=stroke_limit_track, saturate=saturate,
+                        record=record, chunks=2)
+    parallel = jobs > 1
+    tasks = [
+        delayed(_simulate_shard)(design, cases[a:a + shard_cases], cases[0], dist.force_A, dist.output_track,
+                                 dist.noise_track, dist.flutter_track, dist.rro_track, dist.dt, period=period,
+                                 stroke_limit_track=stroke_limit_track, saturate=saturate,
+                                 record=record if a == 0 else 0, chunks=1 if parallel else 2)
+        for a in range(0, len(cases), shard_cases)
+    ]
+    if parallel:
+        parts = list(Parallel(n_jobs=min(jobs, len(tasks)))(tasks))
+    else:
+        parts = [fn(*args, **kwargs) for fn, args, kwargs in tasks]
+    return _merge_shards(parts)
+
+
 def evaluate_candidate(
     name: str,
     design: DualStageDesign,
@@ -108,8 +218,34 @@ def evaluate_candidate(
     saturate: bool,
     jobs: int = 1,
     cache: RunCache | None = None,
+    shard_cases: int = SHARD_CASES,
 ) -> CandidateEvaluation:
-    """Stability on every case, then simulation of the stable ones."""
+    """Stability on every case, then simulation of the stable ones.
+
+    Parameters
+    ----------
+    name : str
+        The candidate's name.
+    design : DualStageDesign
+        The candidate.
+    cases : tuple of PlantCase
+        The plant set, nominal first.
+    dist : Disturbances
+        One disturbance realisation, common to every case.
+    period : int
+        Sectors per revolution ``N``.
+    stroke_limit_track : float
+        PZT stroke limit [track].
+    saturate : bool
+        False leaves the PZT unsaturated.
+    jobs : int
+        Parallel joblib workers for the stability sweep and the simulation shards.
+    cache : RunCache, optional
+        Cache of the stability sweep.
+    shard_cases : int
+        Cases per simulation shard (:func:`simulate_in_shards`); the default keeps
+        the problems in ``problems/`` one compiled call.
+    """
     dt = dist.dt
     stab = stability_sweep(design, cases, dt, jobs=jobs, cache=cache)
     ev = CandidateEvaluation(name, stab)
@@ -117,10 +253,8 @@ def evaluate_candidate(
     if not stable_cases:
         return ev
     t = time.perf_counter()
-    sim: SimulationResult = simulate(
-        design, stable_cases, dist, period=period, stroke_limit_track=stroke_limit_track, saturate=saturate,
-        record=1, chunks=2,
-    )
+    sim = simulate_in_shards(design, stable_cases, dist, period=period, stroke_limit_track=stroke_limit_track,
+                             saturate=saturate, record=1, shard_cases=shard_cases, jobs=jobs)
     ev.sim_seconds = time.perf_counter() - t
     ev.samples = len(stable_cases) * dist.n
     ms = case_metrics(sim)

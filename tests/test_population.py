@@ -1,0 +1,132 @@
+"""A random population of plant cases simulated in shards gives, case for case and bit
+for bit, what one compiled call over all of them gives: a case's result does not depend
+on the other cases of its call, and the shards share one disturbance realisation and
+one PZT voltage limit. (On a Dask cluster: tests/test_executor.py.)"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from design.plantsets import RandomSpread, random_population
+from dualservo.build import build
+from dualservo.problem import load_problem
+from validation.cache import RunCache
+from validation.disturbances import DisturbanceModel, generate
+from validation.engine import SimulationResult, simulate, skip_samples
+from validation.metrics import case_metrics
+from validation.study import evaluate_candidate, simulate_in_shards
+
+ROOT = Path(__file__).resolve().parents[1]
+PERIOD = 220
+STROKE_LIMIT_TRACK = 0.197  # problems/seed_cases.toml [validation]
+REVOLUTIONS = 3  # whole revolutions kept after the 10 ms discarded: the fewest that
+# leave NRPE a variance of two degrees of freedom per sector, and cheap enough for 1000 cases
+SPREAD = RandomSpread(freq_pct=3.0, damping_pct=20.0, gain_pct=10.0)
+
+
+@pytest.fixture(scope="module")
+def seed_drive():
+    """The seed drive with its robust design (problems/seed_cases.toml), built once."""
+    return build(load_problem(ROOT / "problems" / "seed_cases.toml"))
+
+
+def population(built, count: int, seed: int = 7):
+    """``count`` random cases of the seed drive: 3 % frequency, 20 % damping, 10 % gain
+    (one sigma, every mode of both actuators), loop gain 5 %; the nominal first."""
+    return random_population(built.vcm_plant, built.pzt_plant, count=count, seed=seed, vcm_spread=SPREAD,
+                             pzt_spread=SPREAD, loop_gain_pct=5.0)
+
+
+def short_disturbances(dt: float, seed: int = 3):
+    """Every benchmark source over the 10 ms discarded and ``REVOLUTIONS`` revolutions."""
+    return generate(DisturbanceModel(seed=seed), dt, skip_samples(dt) + REVOLUTIONS * PERIOD, period=PERIOD)
+
+
+def assert_same_bits(got: SimulationResult, want: SimulationResult, where: str) -> None:
+    """Every accumulator equal to the last bit (NaN where either diverged to NaN)."""
+    assert got.labels == want.labels, f"{where}: cases out of order"
+    assert got.u_limit_V == want.u_limit_V, f"{where}: voltage limit {got.u_limit_V!r} V, one call {want.u_limit_V!r} V"
+    for name in ("sector_sum", "sector_sq", "stats"):
+        x, y = getattr(got, name), getattr(want, name)
+        assert x.shape == y.shape, f"{where}: {name} has shape {x.shape}, one call {y.shape}"
+        differ = ~((x == y) | (np.isnan(x) & np.isnan(y)))
+        if differ.any():
+            row, col = np.argwhere(differ)[0]
+            pytest.fail(f"{where}: {name}[{row}] of case {want.labels[col]} is {x[row, col]!r}, "
+                        f"{y[row, col]!r} in one call ({int(differ.sum())} entries differ)")
+
+
+def test_a_case_alone_equals_it_among_others(seed_drive):
+    """Each case of a population simulated on its own (one lane padded to four, one
+    thread) equals it among 23 others on two threads; the voltage limit of the set's
+    nominal case passed down (:func:`validation.engine.pzt_voltage_limit`)."""
+    d = seed_drive.candidates["dual_stage_rdob"]
+    cases = population(seed_drive, 24)
+    dist = short_disturbances(seed_drive.dt)
+    together = simulate(d, cases, dist, period=PERIOD, stroke_limit_track=STROKE_LIMIT_TRACK, record=0, chunks=2)
+    saturated = together.stats[8] > 0
+    # the limit matters here: some cases saturate, and their PZT gains differ from the nominal's
+    assert saturated.any() and not saturated.all(), f"{int(saturated.sum())} of 24 cases saturate"
+    for i, case in enumerate(cases):
+        alone = simulate(d, [case], dist, period=PERIOD, stroke_limit_track=STROKE_LIMIT_TRACK, record=0, chunks=1,
+                         limit_case=cases[0])
+        assert alone.labels == (case.label,)
+        for name in ("sector_sum", "sector_sq", "stats"):
+            x, y = getattr(alone, name)[:, 0], getattr(together, name)[:, i]
+            assert np.array_equal(x, y, equal_nan=True), (
+                f"case {case.label}: {name} alone differs from it among others at rows "
+                f"{np.flatnonzero(x != y)[:5].tolist()}, by up to {np.nanmax(np.abs(x - y)):.3e}")
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_shards_merge_to_the_one_call_result(seed_drive, jobs):
+    """Shards of 7 cases (the last one short), in turn here or in two joblib processes:
+    the one-call accumulators, metrics and nominal traces, bit for bit."""
+    d = seed_drive.candidates["dual_stage_rdob"]
+    cases = population(seed_drive, 24, seed=2026)
+    dist = short_disturbances(seed_drive.dt)
+    one = simulate(d, cases, dist, period=PERIOD, stroke_limit_track=STROKE_LIMIT_TRACK, record=1, chunks=2)
+    sharded = simulate_in_shards(d, cases, dist, period=PERIOD, stroke_limit_track=STROKE_LIMIT_TRACK, record=1,
+                                 shard_cases=7, jobs=jobs)
+    assert_same_bits(sharded, one, f"shards of 7, jobs={jobs}")
+    assert sharded.revolutions == one.revolutions == REVOLUTIONS
+    ok = ~one.diverged
+    assert [m for m, k in zip(case_metrics(sharded), ok) if k] == [m for m, k in zip(case_metrics(one), ok) if k]
+    assert sharded.recorded.keys() == one.recorded.keys()
+    for name, trace in one.recorded.items():
+        assert np.array_equal(sharded.recorded[name], trace), f"recorded {name} of the nominal case differs"
+
+
+def test_evaluate_candidate_in_shards_equals_one_call(seed_drive):
+    """evaluate_candidate with a shard a case (one of them unstable, left out) and with
+    the default (one call): the same metrics, worst case, spectra and traces."""
+    d = seed_drive.candidates["dual_stage_rdob"]
+    cases = tuple(population(seed_drive, 64))
+    sim = simulate(d, list(cases), short_disturbances(seed_drive.dt), period=PERIOD, record=0)
+    pick = [0, *np.flatnonzero(sim.diverged)[:1].tolist(), 1, 2]  # an unstable case among stable ones
+    assert len(pick) == 4, "the population has no case that diverges"
+    cases = tuple(cases[i] for i in pick)
+    dist = short_disturbances(seed_drive.dt, seed=11)
+    cache = RunCache()  # the eigenvalues once for both calls
+    kw = dict(period=PERIOD, stroke_limit_track=STROKE_LIMIT_TRACK, saturate=True, cache=cache)
+    one = evaluate_candidate("rdob", d, cases, dist, **kw)
+    sharded = evaluate_candidate("rdob", d, cases, dist, shard_cases=1, **kw)
+    assert one.unstable_cases == sharded.unstable_cases == [cases[1].label]
+    assert list(sharded.metrics) == list(one.metrics) == [cases[i].label for i in (0, 2, 3)]
+    assert sharded.metrics == one.metrics
+    assert sharded.nominal == one.nominal and sharded.worst == one.worst
+    assert one.spectra is not None and sharded.spectra is not None
+    assert np.array_equal(sharded.spectra.pes, one.spectra.pes)
+    for name, trace in one.recorded.items():
+        assert np.array_equal(sharded.recorded[name], trace), f"recorded {name} differs"
+    assert sharded.samples == one.samples
+
+
+def test_shard_size_must_be_positive(seed_drive):
+    d = seed_drive.candidates["dual_stage_rdob"]
+    with pytest.raises(ValueError, match="shard_cases"):
+        simulate_in_shards(d, population(seed_drive, 2), short_disturbances(seed_drive.dt), period=PERIOD,
+                           shard_cases=0)
