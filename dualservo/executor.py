@@ -1,10 +1,21 @@
 """Where the parallel sweeps run: joblib's local processes by default, or a Dask
 distributed cluster (``--executor dask://HOST:PORT``, the optional ``dask`` extra).
 
-The sweeps that dominate a run (closed-loop eigenvalues over candidates x plant
-cases) go through ``joblib.Parallel``; under a Dask executor joblib's ``dask``
-backend ships each task to the cluster's workers. The time simulation stays local
-(a compiled loop over all plants at once).
+Everything that grows with the plant set goes through ``joblib.Parallel``, and under
+a Dask executor joblib's ``dask`` backend ships each task to the cluster's workers:
+
+- the closed-loop eigenvalues, one task per plant case
+  (:func:`validation.stability.stability_sweep`);
+- the time simulation, one task per shard of cases
+  (:func:`validation.study.simulate_in_shards`; a set of at most
+  ``validation.study.SHARD_CASES`` cases stays one local compiled call); the
+  disturbance arrays are arguments of their own, which the backend scatters to the
+  workers once per call;
+- the further disturbance seeds, one task per seed (:func:`validation.study.seed_sweep`).
+
+A case's simulation does not depend on the cases that share its shard, so a run on a
+cluster gives the local run's metrics bit for bit (on workers of the host's
+instruction set: numba compiles for the CPU it runs on).
 """
 
 from __future__ import annotations
