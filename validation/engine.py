@@ -152,8 +152,8 @@ def simulate(
         Contiguous chunks of cases, one thread each (the kernel releases the GIL).
     limit_case : PlantCase, optional
         The case whose PZT sets the voltage limit (:func:`pzt_voltage_limit`); default
-        ``cases[0]``. A call on a subset of a set passes the set's nominal case, so that
-        every case sees the limit it sees when the whole set is simulated at once.
+        ``cases[0]``. A call on part of a set passes the whole set's first case (its
+        nominal), so that every case sees the limit it sees in one call on the set.
 
     Every case runs in its own vector lane on the same disturbance realisation: a
     case's result does not depend on which other cases share the call, nor on

@@ -30,7 +30,7 @@ __all__ = ["SHARD_CASES", "CandidateEvaluation", "disturbance_model", "evaluate_
 
 # Cases per simulation shard: the problems in problems/ (54 cases at most) stay one
 # compiled call as before; a 1000-case population makes four shards. A multiple of
-# the kernel's vector lanes times its two chunks, so that no shard is padded.
+# the kernel's vector lanes times its two chunks, so that only the last shard is padded.
 SHARD_CASES = 256
 
 
