@@ -12,12 +12,12 @@ from pathlib import Path
 
 import control
 import numpy as np
-from dualservo.design.plants import discretize
-from dualservo.validation.disturbances import DisturbanceModel, generate
-from dualservo.validation.engine import simulate
 
 from dualservo.build import build
+from dualservo.design.plants import discretize
 from dualservo.problem import load_problem
+from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.engine import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 REPEATS = 3

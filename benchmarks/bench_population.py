@@ -24,16 +24,16 @@ from pathlib import Path
 import cloudpickle
 import distributed
 import numpy as np
+from joblib import Parallel, delayed
+
+from dualservo.build import build
 from dualservo.design.plantsets import RandomSpread, random_population
+from dualservo.executor import executor
+from dualservo.problem import load_problem
 from dualservo.validation.disturbances import Disturbances, generate
 from dualservo.validation.engine import SimulationResult, simulate
 from dualservo.validation.metrics import case_metrics
 from dualservo.validation.study import SHARD_CASES, disturbance_model, simulate_in_shards
-from joblib import Parallel, delayed
-
-from dualservo.build import build
-from dualservo.executor import executor
-from dualservo.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = 1000

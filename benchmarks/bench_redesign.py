@@ -10,11 +10,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from dualservo.build import build
 from dualservo.design.convex import SOLVER_OPTIONS, QLimits, cosine_basis, solve_rdob_q
 from dualservo.design.passes import loop_problem
 from dualservo.design.refine import refine_numerator
-
-from dualservo.build import build
 from dualservo.problem import parse_problem, read_problem_data
 from dualservo.redesign import redesign_inputs, redesign_settings
 

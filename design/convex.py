@@ -35,6 +35,7 @@ from typing import Any, ClassVar, Literal
 
 import cvxpy as cp
 import numpy as np
+
 from dualservo.design.errors import InfeasibleError, SolverError
 
 __all__ = ["QLimits", "RdobDesignProblem", "RobustPlants", "StrokeTransfer", "ConvexResult", "solve_rdob_q",

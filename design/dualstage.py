@@ -13,6 +13,7 @@ from typing import Literal
 
 import control
 import numpy as np
+
 from dualservo.design.errors import DesignError
 from dualservo.design.filters import NotchSpec, notch_bank
 from dualservo.design.lqg_ltr import LtrDesign

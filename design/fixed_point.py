@@ -33,9 +33,10 @@ from typing import Literal
 
 import numpy as np
 import scipy.signal as sig
+from numpy.typing import ArrayLike
+
 from dualservo.design.errors import FirmwareError
 from dualservo.design.margins import margin_grid
-from numpy.typing import ArrayLike
 
 __all__ = [
     "FirmwareError",

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
+
 from dualservo.design.lqg_ltr import _dare
 
 __all__ = ["GeneralizedPlant", "H2Limit", "h2_limit", "lqg_closed_loop_variance"]

@@ -28,6 +28,7 @@ from typing import Literal
 import control
 import numpy as np
 import scipy.linalg as sla
+
 from dualservo.design.errors import LtrConditionError, SolverError
 from dualservo.design.lti import freqresp, series
 

@@ -16,8 +16,9 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
-from dualservo.design.lti import freqresp
 from scipy.optimize import brentq
+
+from dualservo.design.lti import freqresp
 
 __all__ = ["Crossing", "Margins", "margins", "margin_grid"]
 

@@ -21,6 +21,7 @@ from typing import Literal
 
 import control
 import numpy as np
+
 from dualservo.design.convex import ConvexResult, QLimits, RdobDesignProblem, cosine_basis, evaluate_h, solve_rdob_q
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.errors import DesignError, InfeasibleError, SolverError

@@ -13,6 +13,7 @@ from typing import Literal
 import control
 import numpy as np
 import scipy.linalg as sla
+
 from dualservo.design.lti import pure_delay
 
 __all__ = [

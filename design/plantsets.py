@@ -21,6 +21,7 @@ from itertools import product
 from typing import Literal
 
 import numpy as np
+
 from dualservo.design.errors import DesignError
 from dualservo.design.plants import ModalPlant, Mode, PlantCase
 

@@ -21,6 +21,7 @@ from typing import Literal
 import control
 import numpy as np
 import scipy.signal as sig
+
 from dualservo.design.errors import DesignError
 from dualservo.design.filters import ZeroPhaseFilter
 from dualservo.design.grids import comb_grid

@@ -10,6 +10,7 @@ from typing import Literal
 
 import control
 import numpy as np
+
 from dualservo.design.convex import RdobDesignProblem, RobustPlants, StrokeTransfer, fir_from_coefficients
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.errors import DesignError

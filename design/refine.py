@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 import casadi as ca
 import numpy as np
 import scipy.signal as sig
+
 from dualservo.design.convex import QLimits, RdobDesignProblem, evaluate_h
 
 __all__ = ["IirNumerator", "RefineResult", "refine_numerator", "fit_numerator"]

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from dualservo.design.plants import ModalPlant, Mode
 
 ROOT = Path(__file__).resolve().parents[1]

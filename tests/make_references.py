@@ -15,9 +15,8 @@ import tempfile
 from datetime import date
 from pathlib import Path
 
-from dualservo.validation.cache import RunCache
-
 from dualservo.pipeline import run_problem
+from dualservo.validation.cache import RunCache
 from tests.regression_config import REFERENCE_DIR, REVOLUTIONS, ROOT, problem_paths, reduced_problem, summarise
 
 

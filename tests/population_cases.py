@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dualservo.design.plants import PlantCase
-from dualservo.design.plantsets import RandomSpread, random_population
-from dualservo.validation.disturbances import DisturbanceModel, Disturbances, generate
-from dualservo.validation.engine import SimulationResult, skip_samples
 
 from dualservo.build import Built, build
+from dualservo.design.plants import PlantCase
+from dualservo.design.plantsets import RandomSpread, random_population
 from dualservo.problem import load_problem
+from dualservo.validation.disturbances import DisturbanceModel, Disturbances, generate
+from dualservo.validation.engine import SimulationResult, skip_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 220

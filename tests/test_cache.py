@@ -2,10 +2,9 @@
 
 import copy
 
+from dualservo.export import filters_document
 from dualservo.validation.cache import RunCache
 from dualservo.validation.quantisation import quantisation_key
-
-from dualservo.export import filters_document
 
 
 def test_values_are_copied_in_and_out():

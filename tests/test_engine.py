@@ -8,6 +8,7 @@ from pathlib import Path
 import control
 import numpy as np
 import pytest
+
 from dualservo.design.grids import variance_grid
 from dualservo.design.lti import freqresp
 from dualservo.design.plants import discretize

@@ -6,13 +6,13 @@ from __future__ import annotations
 import time
 
 import pytest
+
+from dualservo.cli import main
+from dualservo.executor import ExecutorError, executor, parse_executor
 from dualservo.validation.engine import simulate
 from dualservo.validation.metrics import case_metrics
 from dualservo.validation.stability import stability_sweep
 from dualservo.validation.study import SHARD_CASES, simulate_in_shards
-
-from dualservo.cli import main
-from dualservo.executor import ExecutorError, executor, parse_executor
 from tests.population_cases import (
     PERIOD,
     STROKE_LIMIT_TRACK,

@@ -5,12 +5,12 @@ import io
 import control
 import numpy as np
 import pytest
-from dualservo.design.margins import margins
-from dualservo.validation import seed_reference as ref
-from dualservo.validation.reproduction import table2_margins
 
+from dualservo.design.margins import margins
 from dualservo.export import closed_loop_arrays
 from dualservo.io import npz_bytes
+from dualservo.validation import seed_reference as ref
+from dualservo.validation.reproduction import table2_margins
 
 KEYS = ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")
 

@@ -3,6 +3,7 @@ the band-pass (38) and the printed bp_sim coefficients."""
 
 import numpy as np
 import pytest
+
 from dualservo.design.filters import (
     NotchSpec,
     butterworth_bandpass,

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import scipy.io
 import scipy.signal as sig
+
 from dualservo.design.fixed_point import (
     FIXED_POINT_BITS,
     FirmwareError,
@@ -23,10 +24,9 @@ from dualservo.design.fixed_point import (
     fixed_point,
     unstable_sections,
 )
-from dualservo.validation.quantisation import _Quantised, quantisation_effects
-
 from dualservo.export import filters_document
 from dualservo.firmware import c_header, mat_bytes, matlab_name
+from dualservo.validation.quantisation import _Quantised, quantisation_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 CAND = "dual_stage_rdob"

@@ -4,6 +4,7 @@ the block diagram closed independently by python-control's ``interconnect``."""
 import control
 import numpy as np
 import pytest
+
 from dualservo.design.loop import decoupled_sensitivity, dual_stage_open_loop
 from dualservo.design.lti import freqresp
 

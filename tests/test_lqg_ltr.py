@@ -4,6 +4,7 @@ Theorem 1 and its conditions, python-control's predictor gain."""
 import control
 import numpy as np
 import pytest
+
 from dualservo.design.errors import LtrConditionError
 from dualservo.design.filters import integrator, lag_compensator
 from dualservo.design.lqg_ltr import (

@@ -4,6 +4,7 @@ it is reliable, and a resonant loop where its polynomial method is not."""
 import control
 import numpy as np
 import pytest
+
 from dualservo.design.lti import freqresp
 from dualservo.design.margins import margins
 

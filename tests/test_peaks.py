@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from dualservo.design.lti import resolve_peaks
 
 DT = 3.7879e-5

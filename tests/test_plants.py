@@ -4,6 +4,7 @@ benchmark's Ver.2 plant set."""
 import numpy as np
 import pytest
 import scipy.signal as sig
+
 from dualservo.design.lti import freqresp
 from dualservo.design.plants import (
     ModalPlant,

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from dualservo.design.grids import sensitivity_grid
 from dualservo.validation import plots
 

@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from dualservo.validation.cache import RunCache
 from dualservo.validation.engine import simulate
 from dualservo.validation.metrics import case_metrics
 from dualservo.validation.study import evaluate_candidate, simulate_in_shards
-
 from tests.population_cases import (
     PERIOD,
     REVOLUTIONS,

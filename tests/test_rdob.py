@@ -4,6 +4,7 @@ Chen & Tomizuka's amplification bound, the DOB response (27) and sensitivity (30
 import control
 import numpy as np
 import pytest
+
 from dualservo.design.errors import DesignError
 from dualservo.design.filters import zero_phase_lowpass
 from dualservo.design.lti import freqresp, series

@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from dualservo.build import build
 from dualservo.design.convex import QLimits, cosine_basis, evaluate, evaluate_h, solve_rdob_q
 from dualservo.design.errors import InfeasibleError
 from dualservo.design.passes import convex_redesign, loop_problem
 from dualservo.design.plants import discretize
-from dualservo.validation.disturbances import DisturbanceModel, generate
-from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
-
-from dualservo.build import build
 from dualservo.problem import ProblemError, parse_problem, read_problem_data
 from dualservo.redesign import redesign_inputs, redesign_settings
+from dualservo.validation.disturbances import DisturbanceModel, generate
+from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 
 ROOT = Path(__file__).resolve().parents[1]
 

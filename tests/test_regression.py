@@ -7,9 +7,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from dualservo.validation.cache import RunCache
 
 from dualservo.pipeline import run_problem
+from dualservo.validation.cache import RunCache
 from tests.regression_config import FIGURES, REFERENCE_DIR, RTOL, problem_paths, reduced_problem, summarise
 
 CACHE = RunCache()

@@ -20,6 +20,7 @@ import control
 import numpy as np
 import scipy.linalg as sla
 import scipy.signal as sig
+
 from dualservo.design.h2 import GeneralizedPlant, H2Limit, h2_limit
 from dualservo.validation.disturbances import DisturbanceModel
 

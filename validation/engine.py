@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 
 import control
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.plants import ModalPlant, PlantCase, discretize
 from dualservo.design.rdob import DisturbanceObserver

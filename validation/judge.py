@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.grids import midway_grid, variance_grid
 from dualservo.design.lti import db

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
 from dualservo.validation.engine import SimulationResult
 
 __all__ = ["PesMetrics", "case_metrics", "metrics_from_series", "worst_case", "METRIC_KEYS"]

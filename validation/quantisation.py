@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.fixed_point import (
     FIXED_POINT_BITS,

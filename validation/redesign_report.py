@@ -7,6 +7,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.grids import midway_grid
 from dualservo.design.h2 import H2Limit

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
 from dualservo.design.grids import midway_grid

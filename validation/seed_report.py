@@ -7,6 +7,7 @@ import html
 from collections.abc import Sequence
 
 import numpy as np
+
 from dualservo.validation import plots
 from dualservo.validation import seed_reference as ref
 from dualservo.validation.report import Page

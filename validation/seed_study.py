@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign, LoopController
 from dualservo.design.grids import sensitivity_grid
 from dualservo.design.plants import ModalPlant, PlantCase

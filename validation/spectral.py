@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.signal as sig
+
 from dualservo.validation.disturbances import DisturbanceModel, flutter_discrete, nss_rro_sequence
 
 __all__ = ["flutter_psd", "integrate_variance", "nrro_variance", "nrro_weight", "rro_harmonic_power"]

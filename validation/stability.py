@@ -11,12 +11,13 @@ import hashlib
 from dataclasses import dataclass
 
 import numpy as np
+from joblib import Parallel, delayed
+from threadpoolctl import threadpool_limits
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.lti import spectral_radius
 from dualservo.design.plants import PlantCase, discretize
 from dualservo.validation.cache import RunCache
-from joblib import Parallel, delayed
-from threadpoolctl import threadpool_limits
 
 __all__ = ["CaseStability", "case_stability", "design_digest", "stability_sweep"]
 

@@ -14,6 +14,9 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from joblib import Parallel, delayed
+from threadpoolctl import threadpool_limits
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.plants import PlantCase, discretize
 from dualservo.validation.cache import RunCache
@@ -21,8 +24,6 @@ from dualservo.validation.disturbances import NSS_FLUTTER, DisturbanceModel, Dis
 from dualservo.validation.engine import SimulationResult, simulate
 from dualservo.validation.metrics import PesMetrics, case_metrics, worst_case
 from dualservo.validation.stability import CaseStability, stability_sweep
-from joblib import Parallel, delayed
-from threadpoolctl import threadpool_limits
 
 __all__ = ["SHARD_CASES", "CandidateEvaluation", "disturbance_model", "evaluate_candidate", "pes_spectra", "Spectra",
            "seed_sweep", "seed_sweep_record", "simulate_in_shards"]

@@ -7,6 +7,7 @@ import html
 from collections.abc import Callable, Sequence
 
 import numpy as np
+
 from dualservo.validation import plots
 from dualservo.validation.metrics import METRIC_KEYS
 from dualservo.validation.report import Page
