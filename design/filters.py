@@ -178,6 +178,20 @@ def zero_phase_lowpass(n0: int) -> ZeroPhaseFilter:
     return ZeroPhaseFilter(np.array([1.0]), np.array([1.0]), taps, n0, 0.0, f"q0(n0={n0})")
 
 
+def lowpass_order_for_cutoff(cutoff_hz: float, dt: float) -> int:
+    """The order ``n0`` of eq. (37) whose ``|q0| = cos(pi f T)^(2 n0)`` is nearest
+    ``1/sqrt(2)`` at ``cutoff_hz`` [Hz] (sample time ``dt`` [s]), at least 1.
+
+    Raises
+    ------
+    ValueError
+        If ``cutoff_hz`` is not in ``(0, 1/(2 dt))``.
+    """
+    if not 0 < cutoff_hz < 0.5 / dt:
+        raise ValueError(f"the q0 cut-off must be in (0, {0.5 / dt:.1f}) Hz, got {cutoff_hz}")
+    return max(1, round(np.log(0.5**0.5) / (2 * np.log(np.cos(np.pi * cutoff_hz * dt)))))
+
+
 def butterworth_bandpass(
     order: int, f_low_hz: float, f_high_hz: float, dt: float
 ) -> tuple[np.ndarray, np.ndarray]:

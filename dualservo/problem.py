@@ -18,6 +18,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from dualservo.design.filters import lowpass_order_for_cutoff
+
 __all__ = [
     "ProblemError",
     "Problem",
@@ -340,8 +342,7 @@ class RdobSpec(_Strict):
         if self.n0 is not None:
             return self.n0
         assert self.cutoff_hz is not None  # the validator asks for one of the two
-        c = math.cos(math.pi * self.cutoff_hz * dt)
-        return max(1, round(math.log(0.5 ** 0.5) / (2 * math.log(c))))
+        return lowpass_order_for_cutoff(self.cutoff_hz, dt)
 
 
 class DesignSpec(_Strict):
