@@ -34,6 +34,7 @@ __all__ = [
     "RedesignSettings",
     "RedesignData",
     "LoopStep",
+    "LoopRefinement",
     "LimitBrokenError",
     "redesign_data",
     "loop_problem",
@@ -43,6 +44,7 @@ __all__ = [
     "refine_design",
     "BACK_OFF_DB",
     "BACK_OFF_REL",
+    "backed_off",
 ]
 
 Loop = Literal["vcm", "pzt"]
