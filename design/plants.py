@@ -20,7 +20,9 @@ __all__ = [
     "resonance_inverse",
     "Mode",
     "ModalPlant",
+    "Plant",
     "PlantCase",
+    "StatePlant",
     "continuous_ss",
     "discretize",
     "nominal_vcm",
@@ -130,12 +132,80 @@ class ModalPlant:
 
 
 @dataclass(frozen=True)
+class StatePlant:
+    """A continuous SISO plant given as a state space ``(A, B, C, D)`` (a model read from a
+    file: identified, or from a finite-element reduction), with the input delay and the
+    loop gain of :class:`ModalPlant`. It has no modes a plant set could vary; its cases
+    differ by loop gain. The matrices are kept as nested tuples (hashable, so that run
+    caches can key on the plant); :meth:`matrices` gives them as arrays.
+
+    Raises
+    ------
+    ValueError
+        Shapes that are not SISO or disagree, a value that is not finite, a negative
+        input delay.
+    """
+
+    A: tuple[tuple[float, ...], ...]
+    B: tuple[tuple[float, ...], ...]
+    C: tuple[tuple[float, ...], ...]
+    D: tuple[tuple[float, ...], ...]
+    input_delay_s: float = 0.0
+    loop_gain: float = 1.0
+    source: str = field(default="", compare=False)
+
+    rigid = "none"
+
+    def __post_init__(self) -> None:
+        arrays = [np.atleast_2d(np.asarray(m, float)) if np.size(m) else np.zeros((0, 0)) for m in
+                  (self.A, self.B, self.C, self.D)]
+        n = arrays[0].shape[0]
+        if n == 0:
+            arrays[1:3] = [np.zeros((0, 1)), np.zeros((1, 0))]
+        shapes = [a.shape for a in arrays]
+        if shapes != [(n, n), (n, 1), (1, n), (1, 1)]:
+            raise ValueError(f"a SISO state space needs A n x n, B n x 1, C 1 x n, D 1 x 1; got shapes "
+                             f"{', '.join(' x '.join(map(str, sh)) for sh in shapes)}")
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("the state space holds a value that is not finite")
+        if self.input_delay_s < 0:
+            raise ValueError(f"input delay must be >= 0 s, got {self.input_delay_s}")
+        for name, a in zip("ABCD", arrays, strict=True):
+            object.__setattr__(self, name, tuple(map(tuple, a.tolist())))
+
+    @property
+    def modes(self) -> tuple[Mode, ...]:
+        """None: a given state space has no modes to vary."""
+        return ()
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C, D)`` as arrays, without the loop gain."""
+        n = len(self.A)
+        A = np.array(self.A, float).reshape(n, n)
+        return A, np.array(self.B, float).reshape(n, 1), np.array(self.C, float).reshape(1, n), \
+            np.array(self.D, float).reshape(1, 1)
+
+    def response_s(self, f_hz: np.ndarray) -> np.ndarray:
+        """Continuous frequency response ``G(j 2 pi f)`` (input delay included)."""
+        s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+        A, B, C, D = self.matrices()
+        eye = np.eye(A.shape[0])
+        g = np.array([(C @ np.linalg.solve(si * eye - A, B)).item() for si in s.ravel()]).reshape(s.shape) \
+            if A.size else np.zeros(s.shape, complex)
+        return self.loop_gain * (g + D.item()) * np.exp(-s * self.input_delay_s)
+
+
+Plant = ModalPlant | StatePlant
+"""A full-order continuous plant: modal (any number of modes) or a given state space."""
+
+
+@dataclass(frozen=True)
 class PlantCase:
     """One member of a plant set: a label and the VCM and PZT plants it uses."""
 
     label: str
-    vcm: ModalPlant
-    pzt: ModalPlant | None = None
+    vcm: Plant
+    pzt: Plant | None = None
     meta: dict = field(default_factory=dict, compare=False)
 
 
@@ -144,12 +214,17 @@ def rpm_sample_time(rpm: float, sectors: int) -> float:
     return 60.0 / (rpm * sectors)
 
 
-def continuous_ss(plant: ModalPlant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous state-space realisation ``(A, B, C, D)`` without the input delay.
+def continuous_ss(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous state-space realisation ``(A, B, C, D)`` without the input delay, the
+    loop gain included.
 
     Modes use the scaled coordinates ``(x, x'/w)`` so that the state matrix stays
-    well conditioned when frequencies span 90 Hz to 16 kHz.
+    well conditioned when frequencies span 90 Hz to 16 kHz; a :class:`StatePlant` is
+    its own realisation.
     """
+    if isinstance(plant, StatePlant):
+        a, b, c, d = plant.matrices()
+        return a, plant.loop_gain * b, c, plant.loop_gain * d
     blocks_A, blocks_B, blocks_C = [], [], []
     D = 0.0
     k = plant.loop_gain
@@ -184,7 +259,7 @@ def _zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, 
     return E[:n, :n], E[:n, n:]
 
 
-def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
+def discretize(plant: Plant, dt: float) -> control.StateSpace:
     """Exact zero-order-hold discretisation at ``dt`` [s], input delay included.
 
     A delay ``tau = d dt + theta`` (``0 <= theta < dt``) gives
@@ -197,7 +272,7 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
 
     Parameters
     ----------
-    plant : ModalPlant
+    plant : ModalPlant or StatePlant
         The continuous plant, its input delay ``plant.input_delay_s`` [s] included.
     dt : float
         Sample time [s].
@@ -227,6 +302,9 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
         theta = 0.0
     Phi, Gam = _zoh_integrals(A, B, dt)
     if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam))):
+        if isinstance(plant, StatePlant):
+            raise ValueError(f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows (the largest "
+                             f"eigenvalue of A has modulus {np.max(np.abs(np.linalg.eigvals(A))):.4g} 1/s)")
         raise ValueError(
             f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows for modes up to "
             f"{max((m.freq_hz for m in plant.modes), default=0):g} Hz, damping up to "

@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from dualservo.design.errors import DesignError
-from dualservo.design.plants import ModalPlant, Mode, PlantCase
+from dualservo.design.plants import Mode, Plant, PlantCase, StatePlant
 
 __all__ = ["VariationTable", "RandomSpread", "plant_cases", "random_population", "vary"]
 
@@ -78,8 +78,8 @@ class VariationTable:
         return out
 
 
-def vary(plant: ModalPlant, freq_pct: Sequence[float], damping_pct: Sequence[float], gain_pct: Sequence[float],
-         loop_gain: float = 1.0) -> ModalPlant:
+def vary(plant: Plant, freq_pct: Sequence[float], damping_pct: Sequence[float], gain_pct: Sequence[float],
+         loop_gain: float = 1.0) -> Plant:
     """``plant`` with every mode's frequency, damping and gain multiplied by
     ``1 + pct/100`` and its loop gain by ``loop_gain``.
 
@@ -91,6 +91,10 @@ def vary(plant: ModalPlant, freq_pct: Sequence[float], damping_pct: Sequence[flo
     """
     if not loop_gain > 0:
         raise DesignError(f"a loop gain must be > 0, got {loop_gain}")
+    if isinstance(plant, StatePlant):
+        if any(len(v) for v in (freq_pct, damping_pct, gain_pct)):
+            raise DesignError("a plant given as a state space has no modes to vary; vary its loop gain")
+        return replace(plant, loop_gain=plant.loop_gain * loop_gain)
     modes = []
     for n, (m, df, dz, dg) in enumerate(zip(plant.modes, freq_pct, damping_pct, gain_pct, strict=True)):
         f, z = m.freq_hz * (1 + df / 100), m.damping * (1 + dz / 100)
@@ -102,8 +106,8 @@ def vary(plant: ModalPlant, freq_pct: Sequence[float], damping_pct: Sequence[flo
 
 
 def plant_cases(
-    vcm: ModalPlant,
-    pzt: ModalPlant | None,
+    vcm: Plant,
+    pzt: Plant | None,
     *,
     vcm_table: VariationTable = VariationTable(),
     pzt_table: VariationTable = VariationTable(),
@@ -122,6 +126,10 @@ def plant_cases(
     DesignError
         Sizes that disagree, or a variation that makes a case unphysical.
     """
+    for name, plant, table in (("VCM", vcm, vcm_table), ("PZT", pzt, pzt_table)):
+        if isinstance(plant, StatePlant) and table != VariationTable():
+            raise DesignError(f"the {name} is a given state space, with no modes to vary: its plant set can "
+                              "vary loop gains (and PZT gains) only")
     v_rows = vcm_table.variants(len(vcm.modes))
     p_rows = pzt_table.variants(len(pzt.modes)) if pzt is not None else [((), (), ())]
     gains = [float(g) for g in loop_gains]
@@ -172,8 +180,8 @@ class RandomSpread:
 
 
 def random_population(
-    vcm: ModalPlant,
-    pzt: ModalPlant | None,
+    vcm: Plant,
+    pzt: Plant | None,
     *,
     count: int,
     seed: int,
@@ -194,6 +202,10 @@ def random_population(
     """
     if count < 1:
         raise DesignError(f"a population needs at least one case, got count = {count}")
+    for name, plant, spread in (("VCM", vcm, vcm_spread), ("PZT", pzt, pzt_spread)):
+        if isinstance(plant, StatePlant) and spread != RandomSpread():
+            raise DesignError(f"the {name} is a given state space, with no modes to vary: its population can "
+                              "vary the loop gain only")
     rng = np.random.default_rng(seed)
     sv = vcm_spread.per_mode(len(vcm.modes))
     sp = pzt_spread.per_mode(len(pzt.modes)) if pzt is not None else np.zeros((3, 0))

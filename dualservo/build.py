@@ -9,10 +9,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import control
 import numpy as np
+import scipy.signal as sig
 
+from dualservo.datafiles import read_arrays
 from dualservo.design.dualstage import DualStageDesign, LoopController
 from dualservo.design.filters import (
     NotchSpec,
@@ -22,11 +25,15 @@ from dualservo.design.filters import (
     zero_phase_lowpass,
     zero_phase_product,
 )
+from dualservo.design.given import GivenController, given_controller
 from dualservo.design.lqg_ltr import design_plant_model, lqg_ltr
+from dualservo.design.lti import gain as static_gain
 from dualservo.design.plants import (
     ModalPlant,
     Mode,
+    Plant,
     PlantCase,
+    StatePlant,
     discretize,
     nominal_pzt,
     nominal_vcm,
@@ -34,14 +41,18 @@ from dualservo.design.plants import (
 )
 from dualservo.design.plantsets import RandomSpread, VariationTable, plant_cases, random_population
 from dualservo.design.rdob import DisturbanceObserver, rdob_q_filter, relative_degree
+from dualservo.drive_disturbances import problem_disturbances
 from dualservo.problem import (
+    ControllerSpec,
     NamedPlantSet,
+    PlantFileSpec,
     Problem,
     ProblemError,
     RandomSpreadSpec,
     RdobSpec,
     VariationSpec,
 )
+from dualservo.validation.disturbances import DisturbanceModel
 
 __all__ = ["Built", "build"]
 
@@ -53,7 +64,8 @@ class Built:
     ``vcm_plant``, ``pzt_plant`` are the full-order models the candidates are judged on
     and ``vcm_zoh``, ``pzt_zoh`` their exact ZOH discretisations at ``dt``
     (:func:`design.plants.discretize`); ``vcm_nominal``, ``pzt_nominal`` the design
-    models of eq. (3)-(5).
+    models of eq. (3)-(5). ``disturbances``: what a run simulates, the drive's
+    ``[disturbances]`` with the ``[validation]`` choices (None without ``[validation]``).
     """
 
     problem: Problem
@@ -70,6 +82,7 @@ class Built:
     pzt_dob: DisturbanceObserver | None
     candidates: dict[str, DualStageDesign]
     cases: tuple[PlantCase, ...]
+    disturbances: DisturbanceModel | None = None
 
     @property
     def baseline_name(self) -> str:
@@ -107,6 +120,66 @@ def _finite_controller(c: LoopController, name: str) -> None:
     sys = c.ss()
     if not all(np.all(np.isfinite(np.asarray(m, float))) for m in (sys.A, sys.B, sys.C, sys.D)):
         raise ValueError(f"the {name} controller (LQG/LTR, desired dynamics, notches, gain) is not finite")
+
+
+def _given(spec: ControllerSpec, dt: float, key: str) -> GivenController:
+    """A candidate's own controller (inline or from its file) at the PES sample time."""
+    fields = {k: getattr(spec, k) for k in ("sos", "gain", "num", "den", "A", "B", "C", "D")}
+    source, sample_time = "inline", spec.dt_s
+    if spec.file is not None:
+        source = Path(spec.file).name
+        try:
+            arrays = read_arrays(spec.file)
+        except ValueError as exc:
+            raise ProblemError("", [(f"{key}.file", str(exc))]) from None
+        found = {k: arrays[spec.prefix + k] for k in (*fields, "dt_s") if spec.prefix + k in arrays}
+        if "gain" not in found and spec.prefix + "g" in arrays:
+            found["gain"] = arrays[spec.prefix + "g"]
+        if not any(k in found for k in ("sos", "num", "den", "A", "B", "C", "D")):
+            raise ProblemError("", [(f"{key}.file", f"{spec.file} holds none of {spec.prefix}sos, {spec.prefix}num/"
+                                     f"{spec.prefix}den, {spec.prefix}A..D; it has {', '.join(sorted(arrays))}")])
+        if "dt_s" in found:
+            file_dt = float(np.ravel(found.pop("dt_s"))[0])
+            if sample_time is not None and abs(sample_time - file_dt) > 1e-9 * file_dt:
+                raise ProblemError("", [(f"{key}.dt_s", f"{sample_time:g} s, the file says {file_dt:g} s")])
+            sample_time = file_dt
+        fields = {k: (np.ravel(v) if k in ("num", "den") else v) for k, v in found.items()}
+        if "gain" in fields:
+            fields["gain"] = float(np.ravel(fields["gain"])[0])
+    if sample_time is not None and abs(sample_time - dt) > 1e-9 * dt:
+        raise ProblemError("", [(f"{key}.dt_s", f"{sample_time:.9g} s is not the drive's PES sample time {dt:.9g} s (a "
+                                 "controller at another rate must be resampled, or the drive's timing changed)")])
+    gain_value = fields.pop("gain", None)
+    return given_controller(dt=dt, gain=1.0 if gain_value is None else gain_value, acts_on=spec.acts_on,
+                            source=source, **fields)
+
+
+def _file_plant(spec: PlantFileSpec, delay_s: float, ky: float, key: str) -> StatePlant:
+    """An actuator's continuous model from its file, its output scaled to track."""
+    try:
+        arrays = read_arrays(spec.file)
+    except ValueError as exc:
+        raise ProblemError("", [(f"{key}.file", str(exc))]) from None
+    names = ("A", "B", "C", "D", "num", "den", "dt_s")
+    named = {k: arrays[spec.prefix + k] for k in names if spec.prefix + k in arrays}
+    if "dt_s" in named:
+        raise ProblemError("", [(f"{key}.file", f"{spec.file} gives {spec.prefix}dt_s: a discrete model; the "
+                                 "simulator discretises the continuous model at the drive's rate, give that")])
+    scale = {"m": ky, "nm": ky * 1e-9, "track": 1.0}[spec.output_unit]
+    with _section(f"{key}.file"):
+        if all(k in named for k in "ABCD"):
+            A, B, C, D = (np.atleast_2d(named[k]) for k in "ABCD")
+        elif "num" in named and "den" in named:
+            num, den = np.trim_zeros(np.ravel(named["num"]), "f"), np.ravel(named["den"])
+            if num.size > den.size or den[0] == 0:
+                raise ValueError(f"{spec.prefix}num / {spec.prefix}den is not proper (polynomials in descending "
+                                 "powers of s, den[0] != 0)")
+            A, B, C, D = sig.tf2ss(num, den)
+        else:
+            raise ValueError(f"{spec.file} holds neither {spec.prefix}A..{spec.prefix}D nor {spec.prefix}num and "
+                             f"{spec.prefix}den; it has {', '.join(sorted(arrays))}")
+        return StatePlant(A, B, scale * np.asarray(C, float), scale * np.asarray(D, float), delay_s,
+                          source=Path(spec.file).name)
 
 
 def _table(spec: VariationSpec) -> VariationTable:
@@ -177,7 +250,9 @@ def build(problem: Problem, path: str = "<problem>") -> Built:
     ProblemError
         For data on which a design step fails (the LTR conditions, an unstable
         nominal inverse, a Q filter that cannot borrow enough delay, a value that
-        overflows a plant or filter), keyed to the problem section that caused it.
+        overflows a plant or filter), keyed to the problem section that caused it;
+        and for ``[disturbances]`` that do not fit the drive (a sequence file missing
+        or of the wrong length, an unstable or improper filter, a bad PSD table).
     """
     try:
         return _build(problem)
@@ -188,21 +263,29 @@ def build(problem: Problem, path: str = "<problem>") -> Built:
 def _build(problem: Problem) -> Built:
     dt = problem.timing.dt
     pv = problem.plant.vcm
+    vcm_plant: Plant
     with _section("plant.vcm"):
-        vcm_plant = ModalPlant(
-            pv.rigid_body,
-            pv.kv_m_per_s2_per_A * problem.ky_track_per_m,
-            _modes(pv.modes),
-            pv.mode_numerator,
-            pv.input_delay(dt),
-        )
+        if pv.model is not None:
+            vcm_plant = _file_plant(pv.model, pv.input_delay(dt), problem.ky_track_per_m, "plant.vcm.model")
+        else:
+            vcm_plant = ModalPlant(
+                pv.rigid_body,
+                pv.kv_m_per_s2_per_A * problem.ky_track_per_m,
+                _modes(pv.modes),
+                pv.mode_numerator,
+                pv.input_delay(dt),
+            )
         vcm_zoh = discretize(vcm_plant, dt)
-    pzt_plant = pzt_zoh = None
+    pzt_plant: Plant | None = None
+    pzt_zoh = None
     if problem.plant.pzt is not None:
         pp = problem.plant.pzt
         with _section("plant.pzt"):
-            pzt_plant = ModalPlant("static" if pp.static_term else "none", pp.kp_track_per_V, _modes(pp.modes),
-                                   pp.mode_numerator, pp.input_delay(dt))
+            if pp.model is not None:
+                pzt_plant = _file_plant(pp.model, pp.input_delay(dt), problem.ky_track_per_m, "plant.pzt.model")
+            else:
+                pzt_plant = ModalPlant("static" if pp.static_term else "none", pp.kp_track_per_V,
+                                       _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt))
             pzt_zoh = discretize(pzt_plant, dt)
 
     dv = problem.design.vcm
@@ -247,12 +330,24 @@ def _build(problem: Problem) -> Built:
     candidates = {}
     for c in problem.candidates:
         dual = c.stages == "dual"
-        with _section(f"candidates.{c.name}"):
+        key = f"candidates.{c.name}"
+        cv: LoopController | GivenController = vcm_controller
+        if c.vcm_controller is not None:
+            with _section(f"{key}.vcm_controller"):
+                cv = _given(c.vcm_controller, dt, f"{key}.vcm_controller")
+        cm: LoopController | GivenController | None = pzt_controller if dual else None
+        if dual and c.pzt_controller is not None:
+            with _section(f"{key}.pzt_controller"):
+                cm = _given(c.pzt_controller, dt, f"{key}.pzt_controller")
+        pm_hat = None  # parse_problem saw to [design.pzt] where the candidate needs it
+        if dual:
+            pm_hat = static_gain(0.0, dt) if c.pm_hat == "none" else pzt_nominal
+        with _section(key):
             candidates[c.name] = DualStageDesign(
                 dt,
-                vcm_controller,
-                pzt_controller if dual else None,
-                pzt_nominal if dual else None,
+                cv,
+                cm,
+                pm_hat,
                 vcm_dob if c.vcm_rdob else None,
                 pzt_dob if (dual and c.pzt_rdob) else None,
                 name=c.name,
@@ -264,7 +359,8 @@ def _build(problem: Problem) -> Built:
     if r is not None and "worst_plants" in r.model_fields_set and r.worst_plants > len(cases):
         raise ProblemError("", [("redesign.worst_plants", f"{r.worst_plants} plants asked for, the plant set has "
                                  f"{len(cases)}")])
+    disturbances = problem_disturbances(problem)
     return Built(
         problem, dt, vcm_plant, pzt_plant, vcm_zoh, pzt_zoh, vcm_nominal, pzt_nominal, vcm_controller,
-        pzt_controller, vcm_dob, pzt_dob, candidates, cases,
+        pzt_controller, vcm_dob, pzt_dob, candidates, cases, disturbances,
     )

@@ -19,6 +19,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from dualservo.design.filters import lowpass_order_for_cutoff
+from dualservo.disturbance_spec import ALTERNATIVES as _DISTURBANCE_ALTERNATIVES
+from dualservo.disturbance_spec import DisturbancesSpec, resolve_paths
 
 __all__ = [
     "ProblemError",
@@ -145,6 +147,17 @@ class _DelayedInput(_Strict):
         return self.input_delay_s or 0.0
 
 
+class PlantFileSpec(_Strict):
+    """An actuator's full-order model read from a file instead of its modes: a continuous
+    state space (arrays A, B, C, D) or transfer function (num, den in descending powers of
+    s; prefer the state space above a few modes), from the actuator's input [A or V] to
+    the head position in ``output_unit``. Its plant-set cases differ by loop gain only."""
+
+    file: str = Field(description="a .json, .npz or .mat file, relative to the TOML that names it")
+    prefix: str = Field("", description="the arrays' names in `file` start with this (say `Pv_` for Pv_A, ...)")
+    output_unit: Literal["m", "nm", "track"] = Field("m", description="the unit of the model's output")
+
+
 class VcmPlantSpec(_DelayedInput):
     """Full-order VCM model: eq. (1), ``K_V/s^2 + sum of modes`` with ``K_V = k_v k_y``, or
     the NSS benchmark's form without the double integrator (its first mode is the
@@ -162,6 +175,10 @@ class VcmPlantSpec(_DelayedInput):
         "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
     )
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
+    model: PlantFileSpec | None = Field(
+        None, description="the full-order model from a file, in place of rigid_body, mode_numerator and modes "
+        "(kv_m_per_s2_per_A still sets the nominal design model)"
+    )
 
 
 class PztPlantSpec(_DelayedInput):
@@ -175,6 +192,9 @@ class PztPlantSpec(_DelayedInput):
         "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
     )
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
+    model: PlantFileSpec | None = Field(
+        None, description="the full-order model from a file, in place of static_term, mode_numerator and modes"
+    )
 
 
 class PlantSpec(_Strict):
@@ -366,12 +386,11 @@ class ValidationSpec(_Strict):
         description="further seeds [-]: every candidate is simulated on each too (result.json seed_sweep); the "
         "headline metrics stay those of `seed`",
     )
-    sources: list[Literal["sensor_noise", "force", "flutter", "rro"]] = Field(
-        ["sensor_noise", "force", "flutter", "rro"], description="disturbance sources switched on"
+    sources: list[Literal["sensor_noise", "force", "flutter", "rro", "windage"]] = Field(
+        ["sensor_noise", "force", "flutter", "rro", "windage"],
+        description="disturbance sources of [disturbances] switched on",
     )
-    sensor_noise_sigma_track: NonNegFloat = Field(0.015, description="sensor noise sigma [track]")
-    force_sigma_A: NonNegFloat = Field(1.0e-4, description="force disturbance sigma at the input rate [A]")
-    flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the nine flutter amplitudes [-]")
+    flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the flutter amplitudes of [disturbances] [-]")
     rro_scale: NonNegFloat = Field(1.0, description="multiplier on the RRO sinusoids and sequence [-]")
     stroke_limit_track: PositiveFloat | None = Field(
         None, description="PZT stroke limit [track]; or give stroke_limit_nm (neither: 50 nm)"
@@ -490,8 +509,43 @@ class ConstraintSpec(_Strict):
     limit: float = Field(description="upper limit, in the unit of the name [dB, %TP or -]")
 
 
+class ControllerSpec(_Strict):
+    """A feedback controller the user brings, in place of the LQG/LTR recipe of
+    ``[design]``: second-order sections, a transfer function or a state space, inline or
+    read from a file. Polynomials in powers of z^-1, a section row ``[b0, b1, b2, a0, a1,
+    a2]`` (MATLAB's ``tf2sos``); discrete at the PES sample time."""
+
+    file: str | None = Field(
+        None, description="a .json, .npz or .mat file holding the arrays (named as the keys below, after `prefix`; "
+        "`g` is read as `gain`), relative to the TOML that names it; or give them inline"
+    )
+    prefix: str = Field("", description="the arrays' names in `file` start with this (say `Cv_` for Cv_A, Cv_B, ...)")
+    sos: list[list[float]] | None = Field(None, description="second-order sections, rows of six [-]")
+    gain: float | None = Field(None, description="the gain in front of `sos` (MATLAB's g) [-]; 1 when absent")
+    num: list[float] | None = Field(None, description="transfer-function numerator b0, b1, ... [-]")
+    den: list[float] | None = Field(None, description="transfer-function denominator a0, a1, ... [-]")
+    A: list[list[float]] | None = Field(None, description="state matrix [-]")
+    B: list[list[float]] | None = Field(None, description="input matrix, n x 1 [-]")
+    C: list[list[float]] | None = Field(None, description="output matrix, 1 x n [-]")
+    D: list[list[float]] | None = Field(None, description="feedthrough, 1 x 1 [-]")
+    dt_s: PositiveFloat | None = Field(None, description="its sample time [s]: the drive's PES sample time")
+    acts_on: Literal["e", "pes"] = Field(
+        "e", description="its input: e = -PES (the framework's sign), or the PES itself (its output is negated)"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ControllerSpec:
+        inline = [k for k in ("sos", "num", "den", "A", "B", "C", "D") if getattr(self, k) is not None]
+        if self.file is not None and inline:
+            raise ValueError(f"give the coefficients in `file` or inline, not both (inline: {', '.join(inline)})")
+        if self.file is None and not inline:
+            raise ValueError("give `file`, or sos, num and den, or A, B, C, D")
+        return self
+
+
 class CandidateSpec(_Strict):
-    """A controller configuration to judge: stages and which RDOBs are on."""
+    """A controller configuration to judge: stages, which RDOBs are on, and the
+    feedback controllers (the ``[design]`` recipe's, or the user's own)."""
 
     name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="unique name, [a-z0-9_]+")
     role: Literal["baseline", "candidate"] = Field(
@@ -501,6 +555,17 @@ class CandidateSpec(_Strict):
     vcm_rdob: bool = Field(False, description="RDOB on the VCM loop (Figs. 12-13)")
     pzt_rdob: bool = Field(False, description="RDOB on the PZT loop (Fig. 14)")
     source: Literal["design", "convex", "refined"] = Field("design", description="where its filters come from")
+    vcm_controller: ControllerSpec | None = Field(
+        None, description="the VCM controller C_v, given; absent: [design.vcm]'s LQG/LTR recipe"
+    )
+    pzt_controller: ControllerSpec | None = Field(
+        None, description="the PZT controller C_m, given; absent: [design.pzt]'s LQG/LTR recipe"
+    )
+    pm_hat: Literal["nominal", "none"] = Field(
+        "nominal", description="what the VCM controller sees of the PZT (Fig. 3): e + P_m_hat u_m with the nominal "
+        "PZT model of [design.pzt] (the decoupled structure), or e alone (none: the parallel structure, two "
+        "controllers on one error)"
+    )
 
 
 class Problem(_Strict):
@@ -517,6 +582,9 @@ class Problem(_Strict):
     design: DesignSpec = Field(default_factory=DesignSpec)
     candidates: Annotated[list[CandidateSpec], Field(min_length=1)] = Field(
         description="at least one, exactly one baseline"
+    )
+    disturbances: DisturbancesSpec | None = Field(
+        None, description="the drive's disturbances; absent: the NSS benchmark's, problems/drives/nss_disturbances.toml"
     )
     validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
     redesign: RedesignSpec | None = Field(None, description="the convex redesign (kind redesign)")
@@ -608,9 +676,18 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
     for name, rdob in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
         if rdob is not None and rdob.cutoff_hz is not None and rdob.cutoff_hz >= nyq:
             errors.append((f"{name}.cutoff_hz", f"{rdob.cutoff_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
+    for name, spec in (("plant.vcm", p.plant.vcm), ("plant.pzt", p.plant.pzt)):
+        if spec is not None and spec.model is not None and spec.modes:
+            errors.append((f"{name}.model", "give the modes or a model file, not both"))
     for c in p.candidates:
-        if c.stages == "dual" and (p.design.pzt is None or p.plant.pzt is None):
-            errors.append((f"candidates.{c.name}", "a dual-stage candidate needs [design.pzt] and [plant.pzt]"))
+        recipe_needed = c.pzt_controller is None or c.pm_hat == "nominal" or c.pzt_rdob
+        if c.stages == "dual" and (p.plant.pzt is None or (p.design.pzt is None and recipe_needed)):
+            errors.append((f"candidates.{c.name}", "a dual-stage candidate needs [plant.pzt] and [design.pzt] (for "
+                           "its controller, the nominal P_m_hat or the PZT RDOB's model)"))
+        if c.stages == "single":
+            for key in ("pzt_controller", "pm_hat"):
+                if key in c.model_fields_set:
+                    errors.append((f"candidates.{c.name}.{key}", "a single-stage candidate has no PZT loop"))
         if c.vcm_rdob and p.design.vcm_rdob is None:
             errors.append((f"candidates.{c.name}", "vcm_rdob = true needs a [design.vcm_rdob] section"))
         if c.pzt_rdob and (p.design.pzt_rdob is None or c.stages != "dual"):
@@ -692,7 +769,7 @@ def parse_problem(data: dict, path: str = "<problem>") -> Problem:
 
 # Keys that give one quantity in alternative forms: a file giving one replaces the
 # base's value in any form.
-_ALTERNATIVES = (frozenset({"input_delay_s", "input_delay_samples"}),)
+_ALTERNATIVES = (frozenset({"input_delay_s", "input_delay_samples"}),) + _DISTURBANCE_ALTERNATIVES
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -729,6 +806,7 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(str(path), [("(file)", f"malformed TOML: {exc}")]) from None
+    _resolve_files(data, path.parent)  # file names relative to the file that gives them
     base = data.pop("extends", None)
     if base is None:
         return data
@@ -744,6 +822,32 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     if not is_file:
         raise ProblemError(str(path), [("extends", f"no such problem file: {base}")])
     return _merge(_read_toml(base_path, seen + (base_path,)), data)
+
+
+def _resolve_file(spec: object, base_dir: Path) -> None:
+    """``spec["file"]`` made absolute, relative to ``base_dir``, when it is a path string."""
+    name = spec.get("file") if isinstance(spec, dict) else None
+    if isinstance(name, str):
+        try:
+            spec["file"] = str((base_dir / name).resolve())  # type: ignore[index]
+        except (OSError, ValueError):
+            pass
+
+
+def _resolve_files(data: dict, base_dir: Path) -> None:
+    """Make the file names of one file's parsed TOML absolute, relative to ``base_dir``,
+    in place: the RRO sequence, the plant model files and the candidates' controller
+    files. A value that is not a usable path string is left for the schema or the reader
+    to refuse."""
+    resolve_paths(data, base_dir)
+    plant = data.get("plant")
+    for key in ("vcm", "pzt"):
+        spec = plant.get(key) if isinstance(plant, dict) else None
+        _resolve_file(spec.get("model") if isinstance(spec, dict) else None, base_dir)
+    candidates = data.get("candidates")
+    for cand in candidates if isinstance(candidates, list) else ():
+        for key in ("vcm_controller", "pzt_controller"):
+            _resolve_file(cand.get(key) if isinstance(cand, dict) else None, base_dir)
 
 
 def read_problem_data(path: str | Path) -> dict:

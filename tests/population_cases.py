@@ -4,6 +4,7 @@ comparison of two simulations."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from dualservo.build import Built, build
 from dualservo.design.plants import PlantCase
 from dualservo.design.plantsets import RandomSpread, random_population
 from dualservo.problem import load_problem
-from dualservo.validation.disturbances import DisturbanceModel, Disturbances, generate
+from dualservo.validation.disturbances import Disturbances, generate
 from dualservo.validation.engine import SimulationResult, skip_samples
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +40,10 @@ def population(built: Built, count: int, seed: int = 7) -> list[PlantCase]:
 
 
 def short_disturbances(dt: float, seed: int = 3) -> Disturbances:
-    """Every benchmark source over the 10 ms discarded and ``REVOLUTIONS`` revolutions."""
-    return generate(DisturbanceModel(seed=seed), dt, skip_samples(dt) + REVOLUTIONS * PERIOD, period=PERIOD)
+    """Every benchmark source (the seed drive's, problems/drives/nss_disturbances.toml)
+    over the 10 ms discarded and ``REVOLUTIONS`` revolutions."""
+    model = replace(built_seed_drive().disturbances, seed=seed)
+    return generate(model, dt, skip_samples(dt) + REVOLUTIONS * PERIOD, period=PERIOD)
 
 
 def assert_same_bits(got: SimulationResult, want: SimulationResult, where: str) -> None:

@@ -1,6 +1,7 @@
 """A drive the project was not built around, described as data: 12 VCM modes with the
 rigid body as a 60 Hz mode, 5400 rpm and 300 sectors (27 kHz), a PZT without static term,
-a 9-case plant set of its own (three temperatures x three PZT gains), a 70 nm track pitch.
+a 9-case plant set of its own (three temperatures x three PZT gains), a 70 nm track pitch,
+disturbances of its own in nm (a 300-sample RRO sequence, flutter, windage as a PSD table).
 ``check`` and a short ``run`` must work: no traceback, a stable baseline, figures in %TP
 of that drive's pitch."""
 
@@ -27,8 +28,16 @@ MODES = [(60.0, 0.6, 1.0), (2200.0, 0.02, -0.004), (3900.0, 0.03, -0.6), (4700.0
          (11900.0, 0.005, 0.4), (14100.0, 0.005, -0.3), (17800.0, 0.004, 0.2), (21000.0, 0.004, -0.2)]
 
 
-def drive_doc() -> dict:
-    """The drive and a problem on it, as a problem file would hold them."""
+def rro_sequence_nm(sectors: int = 300) -> np.ndarray:
+    """One revolution of this drive's RRO [nm]: harmonics 1 and 2 plus a 40th-harmonic ripple."""
+    k = np.arange(sectors)
+    return 4.0 * np.sin(2 * np.pi * k / sectors + 0.3) + 1.5 * np.cos(4 * np.pi * k / sectors) \
+        + 0.5 * np.sin(80 * np.pi * k / sectors)
+
+
+def drive_doc(sequence_file: Path) -> dict:
+    """The drive and a problem on it, as a problem file would hold them; its RRO sequence
+    in ``sequence_file``."""
     temps = [[0.0] * 12, [-3.0] * 12, [2.0] * 12]     # frequency shift with temperature [%]
     return {
         "schema": 1,
@@ -41,6 +50,16 @@ def drive_doc() -> dict:
                         "rows": [[1, 1, 1], [2, 2, 1], [3, 3, 1]]},
                 "pzt_gains": [1.0, 0.8, 1.2],
             }},
+        },
+        "disturbances": {
+            "sensor_noise": {"sigma_nm": 1.0},
+            "force": {"sigma_A": 5e-5},
+            "flutter": [{"freq_hz": 950.0, "damping": 0.01, "peak_nm": 8.0},
+                        {"freq_hz": 1400.0, "damping": 0.008, "peak_nm": 4.0}],
+            "windage": {"shaped": [{"f_hz": [10.0, 500.0, 2000.0, 13000.0],
+                                    "psd_nm2_per_hz": [1e-3, 1e-3, 1e-4, 1e-6]}]},
+            "rro": {"harmonics": [1, 2], "amplitudes_nm": [4.0, 1.5], "sequence_file": str(sequence_file),
+                    "sequence_unit": "nm"},
         },
         "timing": {"rpm": 5400.0, "sectors": 300},
         "plant": {
@@ -59,7 +78,7 @@ def drive_doc() -> dict:
             "pzt": {"km_track_per_V": 1.5, "lag_zero_hz": 3000.0, "lag_pole_hz": 2800.0, "gain": 5.0},
             "vcm_rdob": {"alpha": 0.999, "cutoff_hz": 1000.0},
         },
-        "validation": {"revolutions": 8, "seed": 3, "stroke_limit_nm": 30.0, "sources": ["sensor_noise", "force"]},
+        "validation": {"revolutions": 8, "seed": 3, "stroke_limit_nm": 30.0},
         "candidates": [{"name": "single", "role": "baseline", "stages": "single"},
                        {"name": "single_rdob", "stages": "single", "vcm_rdob": True}],
     }
@@ -84,8 +103,10 @@ def _crossover_gain(doc: dict, f_hz: float = 300.0) -> float:
 
 
 @pytest.fixture(scope="module")
-def doc() -> dict:
-    d = drive_doc()
+def doc(tmp_path_factory) -> dict:
+    sequence = tmp_path_factory.mktemp("drive12") / "rro_nm.txt"
+    sequence.write_text("\n".join(repr(float(v)) for v in rro_sequence_nm()) + "\n")
+    d = drive_doc(sequence)
     d["design"]["vcm"]["gain"] = _crossover_gain(d)
     return d
 
@@ -106,6 +127,11 @@ def test_the_drive_derives_from_its_pitch_and_rate(doc):
     assert len(b.cases) == 9 and b.cases[0].label == "model01_gain1.00_pzt1.00"
     assert b.cases[4].pzt.loop_gain == pytest.approx(0.8)
     assert b.cases[1].vcm.modes[3].freq_hz == pytest.approx(4700.0 * 0.97)
+    # its own disturbances, converted from nm with its pitch
+    rro = b.disturbances.rro
+    np.testing.assert_allclose(rro.sequence(300), rro_sequence_nm() / PITCH_NM, rtol=1e-15)
+    assert b.disturbances.sensor_noise.sigma == pytest.approx(1.0 / PITCH_NM)
+    assert b.disturbances.flutter[0].peak_track == pytest.approx(8.0 / PITCH_NM)
 
 
 def test_check_and_a_short_run(doc, tmp_path):
@@ -122,8 +148,8 @@ def test_check_and_a_short_run(doc, tmp_path):
     assert r["sample_time_s"] == pytest.approx(60 / (5400 * 300))
     base = next(c for c in r["candidates"] if c["name"] == "single")
     assert base["closed_loop_stable"] and base["plants"] == 9
-    # %TP of this pitch: the sensor noise alone (0.015 track) sets a floor of a few %TP
-    assert 1.0 < base["metrics"]["pes_3sigma_pct"] < 100.0
+    # %TP of this pitch: the sensor noise alone (1 nm, 1.4 %TP) sets a floor of 3 sigma = 4.3 %TP
+    assert 4.0 < base["metrics"]["pes_3sigma_pct"] < 100.0
 
 
 @pytest.mark.parametrize("key, value, expect", [
@@ -134,6 +160,8 @@ def test_check_and_a_short_run(doc, tmp_path):
     ("plant_set.use", "hot", "plant_set.use"),
     ("timing.input_rate_ratio", 2, "timing.input_rate_ratio"),
     ("plant.vcm.ky_track_per_m", 3.937e6, "plant.vcm.ky_track_per_m"),
+    ("timing.sectors", 320, "disturbances.rro.sequence_file"),
+    ("disturbances.rro.harmonics", [1, 150], "disturbances.rro.harmonics"),
 ])
 def test_bad_drive_data_is_one_keyed_error(doc, tmp_path, key, value, expect):
     bad = json.loads(json.dumps(doc))

@@ -15,7 +15,7 @@ import control
 import numpy as np
 
 from dualservo.design.dualstage import DualStageDesign
-from dualservo.design.plants import ModalPlant, PlantCase, discretize
+from dualservo.design.plants import Plant, PlantCase, discretize
 from dualservo.design.rdob import DisturbanceObserver
 from dualservo.validation._kernels import simulate_chunks
 from dualservo.validation.disturbances import Disturbances
@@ -99,7 +99,7 @@ def _rdob_args(dob: DisturbanceObserver | None, dt: float) -> RdobArrays:
             contiguous(dh), Dh)
 
 
-def _pzt(case: PlantCase) -> ModalPlant:
+def _pzt(case: PlantCase) -> Plant:
     if case.pzt is None:
         raise ValueError(f"a dual-stage candidate needs a PZT plant in every case; case {case.label!r} has none")
     return case.pzt
