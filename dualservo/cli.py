@@ -1,6 +1,6 @@
 """dualservo: run design problems and write their reports, or check problem files.
 
-``dualservo run [PROBLEM.toml ...] [--out DIR] [--jobs N] [--executor local|dask://HOST:PORT]``
+``dualservo run [PROBLEM.toml ...] [--out DIR] [--jobs N] [--force] [--executor local|dask://HOST:PORT]``
 and ``dualservo check FILE ...``.
 
 A thin shell: parse, call, print. Exit status 0 when every problem ran and every
@@ -36,6 +36,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cache = RunCache()
     status = 0
     rows = []
+    reused: set[str] = set()
     paths = _problems(args.problems)
     if not paths:
         print("error: problems: no problem files given and none in problems/", file=sys.stderr)
@@ -48,7 +49,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
             for path in paths:
                 if not args.quiet:
                     print(f"running {path} ...", file=sys.stderr, flush=True)
-                outcome = run_problem(path, out, jobs=jobs, progress=not args.quiet, cache=cache)
+                outcome = run_problem(path, out, jobs=jobs, progress=not args.quiet, cache=cache, force=args.force)
+                if outcome.reused:
+                    reused.add(outcome.name)
+                    if not args.quiet:
+                        print(f"reused {out / outcome.name}: inputs unchanged since it was written (--force "
+                              "recomputes)", file=sys.stderr, flush=True)
                 for line in outcome.errors:
                     print(line, file=sys.stderr)
                 status = max(status, outcome.status)
@@ -57,7 +63,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except ExecutorError as exc:
         print(f"error: --executor: {exc}", file=sys.stderr)
         return 2
-    write_index(out)
+    write_index(out, frozenset(reused))
     if rows:
         _print_summary(rows)
     return status
@@ -106,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--out", default="reports", help="output folder (default: reports/)")
     run.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (default: all cores)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
+    run.add_argument("--force", action="store_true",
+                     help="recompute every problem, even one whose inputs are those of its outputs")
     run.add_argument("--executor", default="local",
                      help="where sweeps run: 'local' (joblib, default) or 'dask://HOST:PORT' (a Dask scheduler)")
     run.set_defaults(func=_cmd_run)

@@ -9,11 +9,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from dualservo.build import Built, build
+from dualservo.drive_disturbances import NSS_DISTURBANCES
 from dualservo.export import closed_loop_arrays, filters_document
 from dualservo.firmware import c_header, mat_bytes
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
-from dualservo.problem import ProblemError, load_problem
+from dualservo.problem import ProblemError, load_problem, read_problem_data
 from dualservo.redesign import run_redesign
+from dualservo.reuse import MARKER, inputs_digest, marker_bytes, reusable
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
 from dualservo.validation.disturbances import generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
@@ -31,6 +33,7 @@ class Outcome:
     status: int  # 0 ok, 1 constraint failed, 2 bad input
     errors: list[str] = field(default_factory=list)
     summary: list[dict] = field(default_factory=list)
+    reused: bool = False  # the outputs of an earlier run with the same inputs were kept
 
 
 # one runner a problem kind
@@ -77,12 +80,27 @@ def check_problem(path: str | Path) -> Built:
     return built
 
 
+def _digest(path: Path, quantisation: bool) -> str | None:
+    """The key of a run of ``path`` (:func:`dualservo.reuse.inputs_digest`); None for a
+    file that does not load (the run reports it)."""
+    try:
+        data = read_problem_data(path)
+    except ProblemError:
+        return None
+    nss = NSS_DISTURBANCES.parent / "nss_rro_sequence.txt"
+    return inputs_digest(data, options={"quantisation": quantisation}, default_files=(NSS_DISTURBANCES, nss))
+
+
 def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = False, cache=None,
-                quantisation: bool = True) -> Outcome:
+                quantisation: bool = True, force: bool = False) -> Outcome:
     """Run one problem file; on bad input nothing of it is written. ``quantisation``
-    False leaves out the fixed-point analysis of result.json (the exports stay)."""
+    False leaves out the fixed-point analysis of result.json (the exports stay). Outputs
+    of an earlier run with the same inputs are kept (``reused``) unless ``force``."""
     t0 = time.perf_counter()
     name = Path(path).stem
+    digest = _digest(Path(path), quantisation)
+    if not force and (marker := reusable(out_dir / name, digest)) is not None:
+        return Outcome(str(path), name, int(marker.get("status", 0)), [], list(marker.get("summary", [])), True)
     try:
         built = check_problem(path)
     except ProblemError as exc:
@@ -132,9 +150,11 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
         "filters.h": c_header(filters, problem=name).encode(),
         "result.json": json_bytes(doc),
     }
+    status = 1 if failed else 0
+    files[MARKER] = marker_bytes(digest, status, summary)
     _ensure_plotly(out_dir)
     write_set(out_dir / name, files)
-    return Outcome(str(path), name, 1 if failed else 0, [], summary)
+    return Outcome(str(path), name, status, [], summary)
 
 
 def _ensure_plotly(out_dir: Path) -> None:
@@ -147,8 +167,9 @@ def _ensure_plotly(out_dir: Path) -> None:
         tmp.replace(target)
 
 
-def write_index(out_dir: Path) -> None:
-    """reports/index.html linking every problem report present in ``out_dir``."""
+def write_index(out_dir: Path, reused: frozenset[str] = frozenset()) -> None:
+    """reports/index.html linking every problem report present in ``out_dir``; the
+    problems in ``reused`` are marked as kept from an earlier run with the same inputs."""
     import html as _html
     import json
 
@@ -166,8 +187,11 @@ def write_index(out_dir: Path) -> None:
         n_pass = sum(bool(c.get("pass")) for c in r.get("seed_checks", []))
         rows.append([f'<a href="{_html.escape(prob)}/report.html">{_html.escape(prob)}</a>', r.get("status", "?"),
                      len(r.get("candidates", [])), f"{n_pass}/{n_checks}" if n_checks else "-",
-                     r.get("timings_s", {}).get("total")])
-    page.text("Every problem's report; result.json, closed_loops.npz and filters.json sit beside each report.")
-    page.table(["problem", "status", "candidates", "seed checks passing", "total time [s]"], rows)
+                     r.get("timings_s", {}).get("total"),
+                     "reused (inputs unchanged)" if prob in reused else "computed"])
+    page.text("Every problem's report; result.json, closed_loops.npz and filters.json sit beside each report. "
+              "A problem whose inputs (the file, what it extends and names, the package source, the libraries' "
+              "versions) are those of its outputs' run is reused, not recomputed; its total time is that run's.")
+    page.table(["problem", "status", "candidates", "seed checks passing", "total time [s]", "this run"], rows)
     _ensure_plotly(out_dir)
     atomic_write_bytes(out_dir / "index.html", page.render().encode())
