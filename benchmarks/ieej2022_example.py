@@ -26,7 +26,8 @@ from pathlib import Path
 import control
 import numpy as np
 
-from dualservo.design.dualstage import DualStageDesign, GivenController
+from dualservo.design.dualstage import DualStageDesign
+from dualservo.design.given import GivenController, given_controller
 from dualservo.design.lti import series
 from dualservo.design.margins import Margins, margins
 from dualservo.design.multirate import MultirateInput
@@ -71,6 +72,13 @@ def _ss(block: dict, input_scale: float = 1.0, *, port_rounding: bool = False) -
     if port_rounding:
         A, B, C, D = (_four_digits(m) for m in (A, B, C, D))
     return control.ss(A, B * input_scale, C, D * input_scale, block["sample_time_s"])
+
+
+def _given(block: dict, pitch_m: float, port_rounding: bool) -> GivenController:
+    """A feedback controller of the JSON file, its input from m to track (times the pitch)."""
+    c = _ss(block, pitch_m, port_rounding=port_rounding)
+    return given_controller(dt=block["sample_time_s"], A=np.asarray(c.A), B=np.asarray(c.B), C=np.asarray(c.C),
+                            D=np.asarray(c.D), source="ieej2022_example_controller.json")
 
 
 def _poly(sections: list[SectionSpec]) -> np.ndarray:
@@ -121,9 +129,8 @@ def build_ieej2022(path: Path = DRIVES / "ieej2022.toml", *, port_rounding: bool
             cases.append(PlantCase(f"case{len(cases) + 1}", vc, pc, meta={"temperature": t, "pzt_gain": pg}))
     doc = json.loads((path.parent / "ieej2022_example_controller.json").read_text())
     zero = control.ss([[0.0]], [[0.0]], [[0.0]], [[0.0]], dt)  # the parallel structure: no P_m_hat
-    design = DualStageDesign(dt, GivenController(_ss(doc["vcm"]["feedback"], pitch_m, port_rounding=port_rounding)),
-                             GivenController(_ss(doc["pzt"]["feedback"], pitch_m, port_rounding=port_rounding)), zero,
-                             name="ieej2022_example")
+    design = DualStageDesign(dt, _given(doc["vcm"]["feedback"], pitch_m, port_rounding),
+                             _given(doc["pzt"]["feedback"], pitch_m, port_rounding), zero, name="ieej2022_example")
     sub, rro = dist.subsampled, dist.rro
     if sub is None or rro is None or rro.sequence_file is None or rro.at != "pes" or rro.sequence_unit != "nm":
         raise ValueError(f"{path}: the IEEJ drive needs [disturbances.subsampled] and an RRO sequence in nm at the PES")

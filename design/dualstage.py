@@ -13,14 +13,16 @@ from typing import Literal
 
 import control
 import numpy as np
+
 from dualservo.design.errors import DesignError
 from dualservo.design.filters import NotchSpec, notch_bank
+from dualservo.design.given import GivenController
 from dualservo.design.lqg_ltr import LtrDesign
 from dualservo.design.lti import close_plant, freqresp, gain, series
 from dualservo.design.margins import Margins, margin_grid, margins
 from dualservo.design.rdob import DisturbanceObserver
 
-__all__ = ["LoopController", "GivenController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
+__all__ = ["LoopController", "FeedbackController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
 
 CLOSED_LOOP_INPUTS = ("force_disturbance_A", "output_disturbance_track", "sensor_noise_track")
 CLOSED_LOOP_OUTPUTS = ("pes_track", "pzt_displacement_track", "vcm_input_A", "pzt_input_V")
@@ -47,19 +49,8 @@ class LoopController:
         return series(*blocks, gain(self.loop_gain, dt))
 
 
-@dataclass(frozen=True)
-class GivenController:
-    """A feedback controller from ``e`` to ``u`` given as a discrete system (a published
-    controller, read from its matrices) in place of the LQG/LTR recipe.
-
-    MERGE (bring your own controller): the schema-level candidates of that work may
-    replace this; it is the minimal form :class:`DualStageDesign` needs (``ss()``).
-    """
-
-    system: control.StateSpace
-
-    def ss(self) -> control.StateSpace:
-        return self.system
+FeedbackController = LoopController | GivenController
+"""A loop's feedback controller: the LQG/LTR recipe's, or one the user gave."""
 
 
 @dataclass(frozen=True)
@@ -70,17 +61,19 @@ class DualStageDesign:
     ----------
     dt : float
         PES sample time [s].
-    vcm, pzt : LoopController
-        Baseline controllers ``C_v``, ``C_m`` (``pzt`` None for single stage).
+    vcm, pzt : FeedbackController
+        Baseline controllers ``C_v``, ``C_m`` (``pzt`` None for single stage): the
+        LQG/LTR recipe's (:class:`LoopController`) or given (:class:`GivenController`).
     pm_hat : control.StateSpace or None
-        The PZT output estimate used to decouple the loops (the nominal PZT model).
+        The PZT output estimate used to decouple the loops (the nominal PZT model; zero
+        for the parallel structure, both controllers on ``e``).
     vcm_dob, pzt_dob : DisturbanceObserver or None
         RDOB on the VCM loop (Figs. 12-13) and on the PZT loop (Fig. 14).
     """
 
     dt: float
-    vcm: LoopController | GivenController
-    pzt: LoopController | GivenController | None = None
+    vcm: FeedbackController
+    pzt: FeedbackController | None = None
     pm_hat: control.StateSpace | None = None
     vcm_dob: DisturbanceObserver | None = None
     pzt_dob: DisturbanceObserver | None = None

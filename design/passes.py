@@ -21,6 +21,7 @@ from typing import Literal
 
 import control
 import numpy as np
+
 from dualservo.design.convex import ConvexResult, QLimits, RdobDesignProblem, cosine_basis, evaluate_h, solve_rdob_q
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.errors import DesignError, InfeasibleError, SolverError
@@ -33,6 +34,7 @@ __all__ = [
     "RedesignSettings",
     "RedesignData",
     "LoopStep",
+    "LoopRefinement",
     "LimitBrokenError",
     "redesign_data",
     "loop_problem",
@@ -42,6 +44,7 @@ __all__ = [
     "refine_design",
     "BACK_OFF_DB",
     "BACK_OFF_REL",
+    "backed_off",
 ]
 
 Loop = Literal["vcm", "pzt"]

@@ -1,5 +1,5 @@
-"""Plant models: the full modal VCM and PZT models, their nominal design models, and
-the NSS benchmark's plant variation set.
+"""Plant models: the full modal VCM and PZT models and their nominal design models
+(plant sets: :mod:`design.plantsets`).
 
 Seed report eq. (1)-(6), Table 1; benchmark facts in ``hdd_benchmark.md``.
 Units: position in tracks, VCM input in amperes, PZT input in volts, time in seconds.
@@ -8,12 +8,12 @@ Units: position in tracks, VCM input in amperes, PZT input in volts, time in sec
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from itertools import product
 from typing import Literal
 
 import control
 import numpy as np
 import scipy.linalg as sla
+
 from dualservo.design.lti import pure_delay
 from dualservo.design.multirate import MultirateInput, lift
 
@@ -21,12 +21,13 @@ __all__ = [
     "resonance_inverse",
     "Mode",
     "ModalPlant",
+    "Plant",
     "PlantCase",
+    "StatePlant",
     "continuous_ss",
     "discretize",
     "nominal_vcm",
     "nominal_pzt",
-    "benchmark_v2_cases",
     "rpm_sample_time",
 ]
 
@@ -146,12 +147,80 @@ class ModalPlant:
 
 
 @dataclass(frozen=True)
+class StatePlant:
+    """A continuous SISO plant given as a state space ``(A, B, C, D)`` (a model read from a
+    file: identified, or from a finite-element reduction), with the input delay and the
+    loop gain of :class:`ModalPlant`. It has no modes a plant set could vary; its cases
+    differ by loop gain. The matrices are kept as nested tuples (hashable, so that run
+    caches can key on the plant); :meth:`matrices` gives them as arrays.
+
+    Raises
+    ------
+    ValueError
+        Shapes that are not SISO or disagree, a value that is not finite, a negative
+        input delay.
+    """
+
+    A: tuple[tuple[float, ...], ...]
+    B: tuple[tuple[float, ...], ...]
+    C: tuple[tuple[float, ...], ...]
+    D: tuple[tuple[float, ...], ...]
+    input_delay_s: float = 0.0
+    loop_gain: float = 1.0
+    source: str = field(default="", compare=False)
+
+    rigid = "none"
+
+    def __post_init__(self) -> None:
+        arrays = [np.atleast_2d(np.asarray(m, float)) if np.size(m) else np.zeros((0, 0)) for m in
+                  (self.A, self.B, self.C, self.D)]
+        n = arrays[0].shape[0]
+        if n == 0:
+            arrays[1:3] = [np.zeros((0, 1)), np.zeros((1, 0))]
+        shapes = [a.shape for a in arrays]
+        if shapes != [(n, n), (n, 1), (1, n), (1, 1)]:
+            raise ValueError(f"a SISO state space needs A n x n, B n x 1, C 1 x n, D 1 x 1; got shapes "
+                             f"{', '.join(' x '.join(map(str, sh)) for sh in shapes)}")
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("the state space holds a value that is not finite")
+        if self.input_delay_s < 0:
+            raise ValueError(f"input delay must be >= 0 s, got {self.input_delay_s}")
+        for name, a in zip("ABCD", arrays, strict=True):
+            object.__setattr__(self, name, tuple(map(tuple, a.tolist())))
+
+    @property
+    def modes(self) -> tuple[Mode, ...]:
+        """None: a given state space has no modes to vary."""
+        return ()
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C, D)`` as arrays, without the loop gain."""
+        n = len(self.A)
+        A = np.array(self.A, float).reshape(n, n)
+        return A, np.array(self.B, float).reshape(n, 1), np.array(self.C, float).reshape(1, n), \
+            np.array(self.D, float).reshape(1, 1)
+
+    def response_s(self, f_hz: np.ndarray) -> np.ndarray:
+        """Continuous frequency response ``G(j 2 pi f)`` (input delay included)."""
+        s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+        A, B, C, D = self.matrices()
+        eye = np.eye(A.shape[0])
+        g = np.array([(C @ np.linalg.solve(si * eye - A, B)).item() for si in s.ravel()]).reshape(s.shape) \
+            if A.size else np.zeros(s.shape, complex)
+        return self.loop_gain * (g + D.item()) * np.exp(-s * self.input_delay_s)
+
+
+Plant = ModalPlant | StatePlant
+"""A full-order continuous plant: modal (any number of modes) or a given state space."""
+
+
+@dataclass(frozen=True)
 class PlantCase:
     """One member of a plant set: a label and the VCM and PZT plants it uses."""
 
     label: str
-    vcm: ModalPlant
-    pzt: ModalPlant | None = None
+    vcm: Plant
+    pzt: Plant | None = None
     meta: dict = field(default_factory=dict, compare=False)
 
 
@@ -160,12 +229,17 @@ def rpm_sample_time(rpm: float, sectors: int) -> float:
     return 60.0 / (rpm * sectors)
 
 
-def continuous_ss(plant: ModalPlant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous state-space realisation ``(A, B, C, D)`` without the input delay.
+def continuous_ss(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous state-space realisation ``(A, B, C, D)`` without the input delay, the
+    loop gain included.
 
     Modes use the scaled coordinates ``(x, x'/w)`` so that the state matrix stays
-    well conditioned when frequencies span 90 Hz to 16 kHz.
+    well conditioned when frequencies span 90 Hz to 16 kHz; a :class:`StatePlant` is
+    its own realisation.
     """
+    if isinstance(plant, StatePlant):
+        a, b, c, d = plant.matrices()
+        return a, plant.loop_gain * b, c, plant.loop_gain * d
     blocks_A, blocks_B, blocks_C = [], [], []
     D = 0.0
     k = plant.loop_gain
@@ -200,9 +274,10 @@ def _zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, 
     return E[:n, :n], E[:n, n:]
 
 
-def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
-    """Exact zero-order-hold discretisation at ``dt`` [s], input delay included; a plant
-    with a multirate input (``plant.multirate``) lifted to ``dt`` (:func:`design.multirate.lift`).
+def discretize(plant: Plant, dt: float) -> control.StateSpace:
+    """Exact zero-order-hold discretisation at ``dt`` [s], input delay included; a modal
+    plant with a multirate input (``plant.multirate``) lifted to ``dt``
+    (:func:`design.multirate.lift`).
 
     A delay ``tau = d dt + theta`` (``0 <= theta < dt``) gives
     ``x+ = Phi x + Gamma_0 u(k-d) + Gamma_1 u(k-d-1)`` with
@@ -214,7 +289,7 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
 
     Parameters
     ----------
-    plant : ModalPlant
+    plant : ModalPlant or StatePlant
         The continuous plant, its input delay ``plant.input_delay_s`` [s] included.
     dt : float
         Sample time [s].
@@ -233,11 +308,12 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
     if not dt > 0:
         raise ValueError(f"sample time must be > 0 s, got {dt}")
     A, B, C, D = continuous_ss(plant)
-    if plant.multirate is not None:
+    multirate = getattr(plant, "multirate", None)  # a StatePlant has none
+    if multirate is not None:
         if plant.input_delay_s != 0.0 or np.any(D != 0):
             raise ValueError("a plant with a multirate input must be strictly proper and without input delay "
                              f"(input delay {plant.input_delay_s} s, feedthrough {D.item()})")
-        return lift(A, B, C, dt, plant.multirate)
+        return lift(A, B, C, dt, multirate)
     n = A.shape[0]
     whole, frac = divmod(plant.input_delay_s, dt)
     d = int(round(whole))
@@ -249,6 +325,9 @@ def discretize(plant: ModalPlant, dt: float) -> control.StateSpace:
         theta = 0.0
     Phi, Gam = _zoh_integrals(A, B, dt)
     if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam))):
+        if isinstance(plant, StatePlant):
+            raise ValueError(f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows (the largest "
+                             f"eigenvalue of A has modulus {np.max(np.abs(np.linalg.eigvals(A))):.4g} 1/s)")
         raise ValueError(
             f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows for modes up to "
             f"{max((m.freq_hz for m in plant.modes), default=0):g} Hz, damping up to "
@@ -321,53 +400,3 @@ def nominal_vcm(
 def nominal_pzt(km: float, dt: float) -> control.StateSpace:
     """Nominal PZT design model, eq. (5): ``x_m(k+1) = 0 x_m(k) + K_m u_m``, ``y = x_m``."""
     return control.ss([[0.0]], [[km]], [[1.0]], [[0.0]], dt)
-
-
-# NSS benchmark Ver.2, modes 3-7 (the seed's Table 1 VCM modes), as percent changes.
-_V2_DFN = ((0, 0, 0, 0, 0), (2.5, 0.5, 0.5, 0.5, 0.5), (-5, -2, -2, -2, -2))
-_V2_DZETA = ((0, 0, 0, 0, 0), (0, 0, -50, -50, -50), (0, 0, 100, 100, 100))
-_V2_DGAIN = ((0, 0, 0, 0, 0), (20, -200, 0, 0, 0))
-
-
-def benchmark_v2_cases(
-    vcm: ModalPlant,
-    pzt: ModalPlant | None,
-    *,
-    loop_gains: tuple[float, ...] = (1.0, 1.1, 0.9),
-    variations: Literal["ver2", "nominal"] = "ver2",
-) -> list[PlantCase]:
-    """The benchmark's plant set mapped onto the seed's five VCM modes.
-
-    Ver.2 combines three frequency sets, three damping sets and two gain sets into
-    18 plants (benchmark index table: frequency outermost, gain innermost), each at
-    every loop gain; the first case is the nominal plant at loop gain 1. The loop
-    gain multiplies both actuators (a PES-gain variation). The PZT is not part of the
-    benchmark and keeps its nominal modes.
-    """
-    if len(vcm.modes) != 5 and variations == "ver2":
-        raise ValueError(
-            f"the Ver.2 variation set is defined for the seed's 5 VCM modes, got {len(vcm.modes)}"
-        )
-    rows = list(product(range(3), range(3), range(2))) if variations == "ver2" else [(0, 0, 0)]
-    cases = []
-    for lg in loop_gains:
-        for idx, (i, j, k) in enumerate(rows, start=1):
-            modes = tuple(
-                Mode(
-                    m.freq_hz * (1 + _V2_DFN[i][n] / 100),
-                    m.damping * (1 + _V2_DZETA[j][n] / 100),
-                    m.gain * (1 + _V2_DGAIN[k][n] / 100),
-                )
-                for n, m in enumerate(vcm.modes)
-            )
-            v = replace(vcm, modes=modes, loop_gain=vcm.loop_gain * lg)
-            p = None if pzt is None else replace(pzt, loop_gain=pzt.loop_gain * lg)
-            cases.append(
-                PlantCase(
-                    label=f"model{idx:02d}_gain{lg:.2f}",
-                    vcm=v,
-                    pzt=p,
-                    meta={"model": idx, "loop_gain": lg, "index": (i + 1, j + 1, k + 1)},
-                )
-            )
-    return cases

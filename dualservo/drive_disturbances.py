@@ -13,10 +13,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-import scipy.io
 from pydantic import ValidationError
 
+from dualservo.datafiles import read_sequence
 from dualservo.disturbance_spec import DisturbancesSpec, ForceShapedSpec, PositionNoiseSpec, PositionShapedSpec
 from dualservo.problem import Problem, ProblemError, read_problem_data
 from dualservo.validation.disturbances import (
@@ -32,99 +31,19 @@ from dualservo.validation.study import disturbance_model
 
 __all__ = [
     "NSS_DISTURBANCES",
-    "TRACK_PITCH_NM_DEFAULT",
     "drive_disturbances",
     "nss_disturbances_spec",
     "problem_disturbances",
-    "read_sequence",
     "track_pitch_nm",
 ]
 
 NSS_DISTURBANCES = Path(__file__).resolve().parents[1] / "problems" / "drives" / "nss_disturbances.toml"
 """The NSS benchmark's ``[disturbances]``: the default of a problem that gives none."""
 
-TRACK_PITCH_NM_DEFAULT = 254.0
-"""The NSS benchmark's track pitch [nm] (100 kTPI), used until ``[drive]`` gives one."""
-
-MAX_SEQUENCE_FILE_BYTES = 10_000_000
-"""Largest RRO sequence file read [bytes]: one revolution of at most 2000 sectors."""
-
-
 def track_pitch_nm(problem: Problem) -> float:
-    """The drive's track pitch [nm], which converts the nm keys of ``[disturbances]``.
-
-    MERGE (drives as data): ``[drive].track_pitch_nm`` is being added to the schema by
-    the drive-files work; until it is there, the NSS benchmark's 254 nm. Once merged,
-    replace the body by ``return problem.drive.track_pitch_nm``.
-    """
-    pitch = getattr(getattr(problem, "drive", None), "track_pitch_nm", None)
-    return TRACK_PITCH_NM_DEFAULT if pitch is None else float(pitch)
-
-
-def read_sequence(path: str | Path) -> np.ndarray:
-    """One revolution of RRO from a file: ``.txt`` (or ``.csv``: values separated by
-    newlines, commas or blanks, ``#`` starting a comment), ``.npy`` (one array) or
-    ``.mat`` (one numeric variable), as a ``(n,)`` float array in the file's unit.
-
-    Raises
-    ------
-    ValueError
-        The file is missing, unreadable, too large, of another format, or holds no
-        finite one-dimensional sequence; the message says which.
-    """
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-        if not path.is_file():
-            raise ValueError(f"{path} is not a file")
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
-    if size > MAX_SEQUENCE_FILE_BYTES:
-        raise ValueError(f"{path} has {size} bytes, more than {MAX_SEQUENCE_FILE_BYTES} for one revolution")
-    suffix = path.suffix.lower()
-    try:
-        if suffix in (".txt", ".csv"):
-            values = _text_values(path.read_bytes().decode("utf-8"), path)
-        elif suffix == ".npy":
-            values = np.load(path, allow_pickle=False)
-        elif suffix == ".mat":
-            values = _mat_values(path)
-        else:
-            raise ValueError(f"{path}: unknown format {suffix or '(no suffix)'!r}; use .txt (one value a line), "
-                             ".npy or .mat")
-    except (OSError, UnicodeDecodeError, EOFError, scipy.io.matlab.MatReadError) as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from None
-    except ValueError as exc:
-        raise ValueError(str(exc) if str(path) in str(exc) else f"cannot read {path}: {exc}") from None
-    array = np.asarray(values)
-    if array.dtype.kind not in "iuf":
-        raise ValueError(f"{path} holds {array.dtype} values, not real numbers")
-    array = np.squeeze(array.astype(float))
-    if array.ndim != 1 or array.size < 1:
-        raise ValueError(f"{path} holds an array of shape {np.shape(values)}, not one sequence")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{path} holds a value that is not finite (sample {int(np.argmin(np.isfinite(array)))})")
-    return array
-
-
-def _text_values(text: str, path: Path) -> list[float]:
-    values = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        for token in line.split("#", 1)[0].replace(",", " ").split():
-            try:
-                values.append(float(token))
-            except ValueError:
-                raise ValueError(f"{path}, line {number}: {token!r} is not a number") from None
-    return values
-
-
-def _mat_values(path: Path) -> np.ndarray:
-    data = {k: v for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}
-    arrays = {k: v for k, v in data.items() if isinstance(v, np.ndarray) and v.dtype.kind in "iuf"}
-    if len(arrays) != 1:
-        raise ValueError(f"{path} holds {len(arrays)} numeric arrays ({', '.join(sorted(arrays)) or 'none'}); "
-                         "keep the sequence alone in it")
-    return next(iter(arrays.values()))
+    """The drive's track pitch [nm] (``[drive].track_pitch_nm``), which converts the nm
+    keys of ``[disturbances]``."""
+    return problem.drive.track_pitch_nm
 
 
 def nss_disturbances_spec() -> DisturbancesSpec:

@@ -7,8 +7,9 @@ import control
 import numpy as np
 
 from dualservo.build import Built
-from dualservo.design.dualstage import LoopController
+from dualservo.design.dualstage import FeedbackController
 from dualservo.design.filters import notch
+from dualservo.design.given import GivenController
 from dualservo.design.lti import series
 from dualservo.design.rdob import DisturbanceObserver
 
@@ -45,7 +46,26 @@ def _tf_block(sys: control.StateSpace, **extra) -> dict:
             "delay_samples": 0, "sample_time_s": sys.dt, **extra}
 
 
-def _loop_blocks(prefix: str, c: LoopController) -> dict:
+def _given_blocks(prefix: str, c: GivenController) -> dict:
+    """A given controller in the realisation it was given in (its gain a block of its own
+    after second-order sections)."""
+    k, note = c.coefficients, {"equation": "given", "source": c.source, "order": 1}
+    if c.form == "ss":
+        return {f"{prefix}_controller": _ss_block(c.ss(), input="e" if prefix == "pzt" else "e_v", **note)}
+    if c.form == "tf":
+        return {f"{prefix}_controller": {"realisation": "tf", "num": k["num"].tolist(), "den": k["den"].tolist(),
+                                         "delay_samples": 0, "sample_time_s": c.dt, **note}}
+    return {
+        f"{prefix}_controller": {"realisation": "sos", "sos": k["sos"].tolist(), "delay_samples": 0,
+                                 "sample_time_s": c.dt, **note},
+        f"{prefix}_controller_gain": {"realisation": "tf", "num": [float(k["gain"][0])], "den": [1.0],
+                                      "delay_samples": 0, "sample_time_s": c.dt, "order": 2},
+    }
+
+
+def _loop_blocks(prefix: str, c: FeedbackController) -> dict:
+    if isinstance(c, GivenController):
+        return _given_blocks(prefix, c)
     dt = c.desired.dt
     out = {
         f"{prefix}_lqg": _ss_block(c.ltr.controller, equation="(21)" if c.ltr.form == "filter" else "(25)",

@@ -18,6 +18,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from dualservo.design.filters import lowpass_order_for_cutoff
 from dualservo.disturbance_spec import ALTERNATIVES as _DISTURBANCE_ALTERNATIVES
 from dualservo.disturbance_spec import DisturbancesSpec, resolve_paths
 
@@ -90,6 +91,9 @@ class TimingSpec(_Strict):
 
     rpm: PositiveFloat = Field(7200.0, description="spindle speed [rev/min]")
     sectors: Annotated[int, Field(ge=1, le=MAX_SECTORS)] = Field(220, description="servo sectors per revolution [-]")
+    input_rate_ratio: Annotated[int, Field(ge=1)] = Field(
+        1, description="control-input rate over the PES rate, T_s/T_u [-]; the engine runs single rate (1)"
+    )
     sample_time_s: PositiveFloat | None = Field(
         None, description="PES sample time [s]; default 60/(rpm*sectors)"
     )
@@ -143,25 +147,54 @@ class _DelayedInput(_Strict):
         return self.input_delay_s or 0.0
 
 
-class VcmPlantSpec(_DelayedInput):
-    """Full-order VCM model, eq. (1): ``K_V/s^2 + sum of modes``, ``K_V = k_v k_y``."""
+class PlantFileSpec(_Strict):
+    """An actuator's full-order model read from a file instead of its modes: a continuous
+    state space (arrays A, B, C, D) or transfer function (num, den in descending powers of
+    s; prefer the state space above a few modes), from the actuator's input [A or V] to
+    the head position in ``output_unit``. Its plant-set cases differ by loop gain only."""
 
-    kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v [m/(s^2 A)]")
-    ky_track_per_m: PositiveFloat = Field(3.937e6, description="position measurement gain k_y [track/m]")
+    file: str = Field(description="a .json, .npz or .mat file, relative to the TOML that names it")
+    prefix: str = Field("", description="the arrays' names in `file` start with this (say `Pv_` for Pv_A, ...)")
+    output_unit: Literal["m", "nm", "track"] = Field("m", description="the unit of the model's output")
+
+
+class VcmPlantSpec(_DelayedInput):
+    """Full-order VCM model: eq. (1), ``K_V/s^2 + sum of modes`` with ``K_V = k_v k_y``, or
+    the NSS benchmark's form without the double integrator (its first mode is the
+    low-frequency "rigid-body" mode), any number of modes."""
+
+    rigid_body: Literal["double_integrator", "none"] = Field(
+        "double_integrator",
+        description="the rigid body as K_V/s^2 (eq. (1)), or none (give it as a low-frequency mode)",
+    )
+    kv_m_per_s2_per_A: PositiveFloat = Field(951.2, description="acceleration constant k_v = K_f/m [m/(s^2 A)]")
+    ky_track_per_m: PositiveFloat | None = Field(
+        None, description="position measurement gain k_y [track/m]; default 1/track pitch of [drive]"
+    )
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
     )
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
+    model: PlantFileSpec | None = Field(
+        None, description="the full-order model from a file, in place of rigid_body, mode_numerator and modes "
+        "(kv_m_per_s2_per_A still sets the nominal design model)"
+    )
 
 
 class PztPlantSpec(_DelayedInput):
-    """Full-order PZT model, eq. (2): ``K_p + sum of modes``."""
+    """Full-order PZT model, eq. (2): ``K_p + sum of modes``, the static term optional."""
 
-    kp_track_per_V: PositiveFloat = Field(description="static gain K_p [track/V]")
+    kp_track_per_V: PositiveFloat = Field(
+        description="gain K_p [track/V]: the static term, and the K of the k_g mode numerators"
+    )
+    static_term: bool = Field(True, description="the feedthrough K_p of eq. (2); false: the modes alone")
     mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
         "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
     )
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
+    model: PlantFileSpec | None = Field(
+        None, description="the full-order model from a file, in place of static_term, mode_numerator and modes"
+    )
 
 
 class PlantSpec(_Strict):
@@ -171,12 +204,71 @@ class PlantSpec(_Strict):
     pzt: PztPlantSpec | None = None
 
 
-class PlantSetSpec(_Strict):
-    """Which plants every candidate is judged on (the benchmark's Ver.2 set by default)."""
+class VariationSpec(_Strict):
+    """Percent changes of one actuator's modes (the benchmark's variation tables): sets of
+    one value a mode, and the rows that combine them (``design.plantsets.VariationTable``)."""
 
-    variations: Literal["ver2", "nominal"] = Field("ver2", description="NSS Ver.2 18-plant set, or nominal only")
+    freq_pct: list[list[float]] = Field(default_factory=list, description="sets of frequency changes, one a mode [%]")
+    damping_pct: list[list[float]] = Field(default_factory=list, description="sets of damping changes, one a mode [%]")
+    gain_pct: list[list[float]] = Field(default_factory=list, description="sets of modal-gain changes, one a mode [%]")
+    rows: list[Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=3, max_length=3)]] | None = Field(
+        None, description="1-based (frequency, damping, gain) set of each variant [-]; default every combination, "
+        "frequency outermost"
+    )
+
+
+class RandomSpreadSpec(_Strict):
+    """The spread of an actuator's random variation: standard deviation (normal) or
+    half-width (uniform) of each percent change, one value for all modes or one a mode."""
+
+    freq_pct: NonNegFloat | list[NonNegFloat] = Field(0.0, description="frequency spread [%]")
+    damping_pct: NonNegFloat | list[NonNegFloat] = Field(0.0, description="damping spread [%]")
+    gain_pct: NonNegFloat | list[NonNegFloat] = Field(0.0, description="modal-gain spread [%]")
+
+
+class RandomSetSpec(_Strict):
+    """A random population: the nominal plant and ``count - 1`` draws (``design.plantsets.random_population``)."""
+
+    count: Annotated[int, Field(ge=1, le=100_000)] = Field(description="cases, the nominal first [-]")
+    seed: Annotated[int, Field(ge=0)] = Field(description="seed of numpy.random.default_rng [-]")
+    distribution: Literal["normal", "uniform"] = Field("normal", description="distribution of every percent change")
+    vcm: RandomSpreadSpec = Field(default_factory=RandomSpreadSpec)
+    pzt: RandomSpreadSpec = Field(default_factory=RandomSpreadSpec)
+    loop_gain_pct: NonNegFloat = Field(0.0, description="spread of a common loop gain [%]")
+
+
+class NamedPlantSet(_Strict):
+    """A plant set of a drive: variation tables per actuator and gains, or a random population."""
+
+    description: str = Field("", description="free text, with the source of the numbers")
+    vcm: VariationSpec = Field(default_factory=VariationSpec)
+    pzt: VariationSpec = Field(default_factory=VariationSpec)
     loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
-        [1.0, 1.1, 0.9], description="loop-gain multipliers [-]"
+        [1.0], description="loop-gain multipliers on both actuators, the first 1 [-]"
+    )
+    pzt_gains: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
+        [1.0], description="gain multipliers on the PZT alone, the first 1 [-]"
+    )
+    random: RandomSetSpec | None = Field(None, description="a random population instead of the tables")
+
+
+class DriveSpec(_Strict):
+    """The drive a problem is about (problems/drives/*.toml): its name, track pitch and plant sets."""
+
+    name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field("unnamed", description="drive name, [a-z0-9_]+")
+    description: str = Field("", description="free text, with the sources of the numbers")
+    track_pitch_nm: PositiveFloat = Field(254.0, description="track pitch [nm]; %TP and k_y derive from it")
+    plant_sets: dict[str, NamedPlantSet] = Field(
+        default_factory=dict, description="named plant sets the problems choose from with plant_set.use"
+    )
+
+
+class PlantSetSpec(_Strict):
+    """Which plants every candidate is judged on: one of the drive's plant sets, or nominal."""
+
+    use: str = Field("nominal", description="a name under [drive.plant_sets], or 'nominal' (the nominal plant)")
+    loop_gains: Annotated[list[PositiveFloat], Field(min_length=1)] | None = Field(
+        None, description="loop-gain multipliers [-] in place of the set's"
     )
 
 
@@ -241,8 +333,12 @@ class RdobSpec(_Strict):
     period_samples: Annotated[int, Field(ge=1, le=MAX_SECTORS)] | None = Field(
         None, description="disturbance period N [samples]; default the servo sectors"
     )
-    n0: Annotated[int, Field(ge=0, le=MAX_SECTORS)] = Field(
-        description="order of the zero-phase low-pass q0, eq. (37) [-]; its n0 forward steps come out of the period"
+    n0: Annotated[int, Field(ge=0, le=MAX_SECTORS)] | None = Field(
+        None, description="order of the zero-phase low-pass q0, eq. (37) [-]; its n0 forward steps come out of the "
+        "period; or give cutoff_hz"
+    )
+    cutoff_hz: PositiveFloat | None = Field(
+        None, description="-3 dB frequency of q0 [Hz], below Nyquist: n0 the nearest order that gives it; or give n0"
     )
     band_hz: Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)] | None = Field(
         None, description="zero-phase Butterworth band-pass edges, eq. (38) [Hz]"
@@ -256,7 +352,17 @@ class RdobSpec(_Strict):
     def _band(self) -> RdobSpec:
         if self.band_hz is not None and not self.band_hz[0] < self.band_hz[1]:
             raise ValueError("band_hz: the low edge must be below the high edge")
+        if (self.n0 is None) == (self.cutoff_hz is None):
+            raise ValueError("give q0 once: n0 (its order) or cutoff_hz (its -3 dB frequency)")
         return self
+
+    def q0_order(self, dt: float) -> int:
+        """``n0`` of eq. (37): as given, or the nearest order whose ``|q0| = cos(pi f T)^(2 n0)``
+        is ``1/sqrt(2)`` at ``cutoff_hz`` (at least 1)."""
+        if self.n0 is not None:
+            return self.n0
+        assert self.cutoff_hz is not None  # the validator asks for one of the two
+        return lowpass_order_for_cutoff(self.cutoff_hz, dt)
 
 
 class DesignSpec(_Strict):
@@ -286,9 +392,24 @@ class ValidationSpec(_Strict):
     )
     flutter_scale: NonNegFloat = Field(1.0, description="multiplier on the flutter amplitudes of [disturbances] [-]")
     rro_scale: NonNegFloat = Field(1.0, description="multiplier on the RRO sinusoids and sequence [-]")
-    stroke_limit_track: PositiveFloat = Field(0.197, description="PZT stroke limit (50 nm at 254 nm pitch) [track]")
+    stroke_limit_track: PositiveFloat | None = Field(
+        None, description="PZT stroke limit [track]; or give stroke_limit_nm (neither: 50 nm)"
+    )
+    stroke_limit_nm: PositiveFloat | None = Field(
+        None, description="PZT stroke limit [nm], in tracks of the drive's pitch; or give stroke_limit_track"
+    )
+    report_claims: bool = Field(
+        False, description="check the seed report's section-5 claims (its own configurations only)"
+    )
     saturate: bool = Field(True, description="saturate the PZT drive at the stroke limit")
     spectrum_max_hz: PositiveFloat = Field(2000.0, description="upper end of the PES spectra in the report [Hz]")
+
+
+class RedesignTargets(_Strict):
+    """Figures against the baseline that the report says were met or not (not constraints)."""
+
+    worst_pes_3sigma_ratio: PositiveFloat = Field(description="worst-case PES3σ over the baseline's [-]")
+    rpe_pp_ratio: PositiveFloat = Field(description="nominal RPEpp over the baseline's [-]")
 
 
 class RedesignSpec(_Strict):
@@ -310,9 +431,12 @@ class RedesignSpec(_Strict):
         "mean over the nominal and the worst_plants plants (exact (30) on each), or the largest |S| at the "
         "harmonics [-]",
     )
-    worst_plants: Annotated[int, Field(ge=1, le=54)] = Field(
-        6, description="how many plants of the set, those worst for the baseline, the robust objective "
-        "pes_variance_worst averages and the convex problem's peak_sensitivity_db also covers [-]"
+    worst_plants: Annotated[int, Field(ge=1)] = Field(
+        6, description="how many plants of the set (at most its size), those worst for the baseline, the robust "
+        "objective pes_variance_worst averages and the convex problem's peak_sensitivity_db also covers [-]"
+    )
+    targets: RedesignTargets | None = Field(
+        None, description="figures against the baseline reported as met or not; none by default"
     )
     vcm_half_taps: Annotated[int, Field(ge=1, le=200)] = Field(
         24, description="K of the VCM-loop FIR numerator: 2K+1 taps, K forward steps borrowed [samples]"
@@ -358,6 +482,23 @@ class RedesignSpec(_Strict):
     )
 
 
+class PublishedFigure(_Strict):
+    """A published figure to set beside one of ours: its source, what it measured, and
+    which of our candidates and metric it compares with."""
+
+    source: str = Field(description="the publication (authors, venue, year, table or figure)")
+    configuration: str = Field(description="the published controller, in the publication's words")
+    metric: Literal["nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct"] = Field(
+        description="the metric, as result.json names it [%TP]"
+    )
+    value: float = Field(description="the published value [%TP]")
+    candidate: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="our candidate it compares with")
+    where: Literal["nominal", "worst_case"] = Field(
+        "nominal", description="our figure on the nominal plant or the worst case"
+    )
+    differences: str = Field("", description="how the set-ups differ (controller rate, disturbances, protocol)")
+
+
 class ConstraintSpec(_Strict):
     """A constraint every candidate must satisfy (CONTRACT names)."""
 
@@ -368,8 +509,43 @@ class ConstraintSpec(_Strict):
     limit: float = Field(description="upper limit, in the unit of the name [dB, %TP or -]")
 
 
+class ControllerSpec(_Strict):
+    """A feedback controller the user brings, in place of the LQG/LTR recipe of
+    ``[design]``: second-order sections, a transfer function or a state space, inline or
+    read from a file. Polynomials in powers of z^-1, a section row ``[b0, b1, b2, a0, a1,
+    a2]`` (MATLAB's ``tf2sos``); discrete at the PES sample time."""
+
+    file: str | None = Field(
+        None, description="a .json, .npz or .mat file holding the arrays (named as the keys below, after `prefix`; "
+        "`g` is read as `gain`), relative to the TOML that names it; or give them inline"
+    )
+    prefix: str = Field("", description="the arrays' names in `file` start with this (say `Cv_` for Cv_A, Cv_B, ...)")
+    sos: list[list[float]] | None = Field(None, description="second-order sections, rows of six [-]")
+    gain: float | None = Field(None, description="the gain in front of `sos` (MATLAB's g) [-]; 1 when absent")
+    num: list[float] | None = Field(None, description="transfer-function numerator b0, b1, ... [-]")
+    den: list[float] | None = Field(None, description="transfer-function denominator a0, a1, ... [-]")
+    A: list[list[float]] | None = Field(None, description="state matrix [-]")
+    B: list[list[float]] | None = Field(None, description="input matrix, n x 1 [-]")
+    C: list[list[float]] | None = Field(None, description="output matrix, 1 x n [-]")
+    D: list[list[float]] | None = Field(None, description="feedthrough, 1 x 1 [-]")
+    dt_s: PositiveFloat | None = Field(None, description="its sample time [s]: the drive's PES sample time")
+    acts_on: Literal["e", "pes"] = Field(
+        "e", description="its input: e = -PES (the framework's sign), or the PES itself (its output is negated)"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ControllerSpec:
+        inline = [k for k in ("sos", "num", "den", "A", "B", "C", "D") if getattr(self, k) is not None]
+        if self.file is not None and inline:
+            raise ValueError(f"give the coefficients in `file` or inline, not both (inline: {', '.join(inline)})")
+        if self.file is None and not inline:
+            raise ValueError("give `file`, or sos, num and den, or A, B, C, D")
+        return self
+
+
 class CandidateSpec(_Strict):
-    """A controller configuration to judge: stages and which RDOBs are on."""
+    """A controller configuration to judge: stages, which RDOBs are on, and the
+    feedback controllers (the ``[design]`` recipe's, or the user's own)."""
 
     name: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="unique name, [a-z0-9_]+")
     role: Literal["baseline", "candidate"] = Field(
@@ -379,6 +555,17 @@ class CandidateSpec(_Strict):
     vcm_rdob: bool = Field(False, description="RDOB on the VCM loop (Figs. 12-13)")
     pzt_rdob: bool = Field(False, description="RDOB on the PZT loop (Fig. 14)")
     source: Literal["design", "convex", "refined"] = Field("design", description="where its filters come from")
+    vcm_controller: ControllerSpec | None = Field(
+        None, description="the VCM controller C_v, given; absent: [design.vcm]'s LQG/LTR recipe"
+    )
+    pzt_controller: ControllerSpec | None = Field(
+        None, description="the PZT controller C_m, given; absent: [design.pzt]'s LQG/LTR recipe"
+    )
+    pm_hat: Literal["nominal", "none"] = Field(
+        "nominal", description="what the VCM controller sees of the PZT (Fig. 3): e + P_m_hat u_m with the nominal "
+        "PZT model of [design.pzt] (the decoupled structure), or e alone (none: the parallel structure, two "
+        "controllers on one error)"
+    )
 
 
 class Problem(_Strict):
@@ -388,6 +575,7 @@ class Problem(_Strict):
     title: str = Field(description="one line")
     kind: Literal["seed_reproduction", "validation", "redesign"] = Field(description="what the problem does")
     description: str = Field("", description="free text")
+    drive: DriveSpec = Field(default_factory=DriveSpec)
     timing: TimingSpec = Field(default_factory=TimingSpec)
     plant: PlantSpec = Field(default_factory=PlantSpec)
     plant_set: PlantSetSpec = Field(default_factory=PlantSetSpec)
@@ -406,8 +594,32 @@ class Problem(_Strict):
         description="seed_reproduction: dotted keys and the report's literal values, for the as-written comparison",
     )
     assumptions: list[Assumption] = Field(default_factory=list, description="every reconstruction, with its reason")
+    published: list[PublishedFigure] = Field(
+        default_factory=list, description="published figures set beside ours in the report and result.json"
+    )
 
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True, populate_by_name=True)
+
+    @property
+    def ky_track_per_m(self) -> float:
+        """``k_y`` [track/m]: as given, or 1 / the drive's track pitch."""
+        ky = self.plant.vcm.ky_track_per_m
+        return 1e9 / self.drive.track_pitch_nm if ky is None else ky
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stroke_in_track(cls, data: object) -> object:
+        """``validation.stroke_limit_nm`` (default 50 nm) as ``stroke_limit_track`` in the
+        drive's pitch, so that every layer below reads one limit in track."""
+        if not isinstance(data, dict) or not isinstance(data.get("validation"), dict):
+            return data
+        v = data["validation"]
+        drive = data.get("drive") if isinstance(data.get("drive"), dict) else {}
+        pitch, nm = drive.get("track_pitch_nm", 254.0), v.get("stroke_limit_nm", 50.0)
+        if "stroke_limit_track" in v or not all(isinstance(x, (int, float)) and x > 0 for x in (pitch, nm)):
+            return data  # given in track (both given: an error below), or a bad value the fields report
+        rest = {k: x for k, x in v.items() if k != "stroke_limit_nm"}
+        return {**data, "validation": {**rest, "stroke_limit_track": float(nm) / float(pitch)}}
 
     @model_validator(mode="after")
     def _consistency(self) -> Problem:
@@ -424,6 +636,9 @@ class Problem(_Strict):
             raise ValueError("candidates with source 'convex' or 'refined' need kind = 'redesign'")
         if len(set(c.name for c in self.constraints)) != len(self.constraints):
             raise ValueError("each constraint name may appear once")
+        for i, fig in enumerate(self.published):
+            if fig.candidate not in names:
+                raise ValueError(f"published[{i}].candidate: no candidate {fig.candidate!r} (candidates: {names})")
         return self
 
 
@@ -444,9 +659,35 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
     errors: list[tuple[str, str]] = []
     dt = p.timing.dt
     nyq = 0.5 / dt
+    if p.timing.input_rate_ratio != 1:
+        errors.append(("timing.input_rate_ratio", f"{p.timing.input_rate_ratio}: the engine runs the control input at "
+                       "the PES rate only (1); multirate input is not supported yet"))
+    if p.plant_set.use != "nominal" and p.plant_set.use not in p.drive.plant_sets:
+        names = ", ".join(["nominal", *p.drive.plant_sets]) or "nominal"
+        errors.append(("plant_set.use", f"no plant set {p.plant_set.use!r} in [drive.plant_sets]; "
+                       f"the drive has {names}"))
+    ky = p.plant.vcm.ky_track_per_m
+    if ky is not None and abs(ky * p.drive.track_pitch_nm * 1e-9 - 1) > 1e-3:
+        errors.append(("plant.vcm.ky_track_per_m", f"{ky:g} track/m is not 1/track pitch "
+                       f"({1e9 / p.drive.track_pitch_nm:g} track/m at {p.drive.track_pitch_nm:g} nm) to 0.1 %"))
+    if p.validation is not None and p.validation.stroke_limit_track is not None \
+            and p.validation.stroke_limit_nm is not None:
+        errors.append(("validation", "give the stroke limit once: stroke_limit_track or stroke_limit_nm"))
+    for name, rdob in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
+        if rdob is not None and rdob.cutoff_hz is not None and rdob.cutoff_hz >= nyq:
+            errors.append((f"{name}.cutoff_hz", f"{rdob.cutoff_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
+    for name, spec in (("plant.vcm", p.plant.vcm), ("plant.pzt", p.plant.pzt)):
+        if spec is not None and spec.model is not None and spec.modes:
+            errors.append((f"{name}.model", "give the modes or a model file, not both"))
     for c in p.candidates:
-        if c.stages == "dual" and (p.design.pzt is None or p.plant.pzt is None):
-            errors.append((f"candidates.{c.name}", "a dual-stage candidate needs [design.pzt] and [plant.pzt]"))
+        recipe_needed = c.pzt_controller is None or c.pm_hat == "nominal" or c.pzt_rdob
+        if c.stages == "dual" and (p.plant.pzt is None or (p.design.pzt is None and recipe_needed)):
+            errors.append((f"candidates.{c.name}", "a dual-stage candidate needs [plant.pzt] and [design.pzt] (for "
+                           "its controller, the nominal P_m_hat or the PZT RDOB's model)"))
+        if c.stages == "single":
+            for key in ("pzt_controller", "pm_hat"):
+                if key in c.model_fields_set:
+                    errors.append((f"candidates.{c.name}.{key}", "a single-stage candidate has no PZT loop"))
         if c.vcm_rdob and p.design.vcm_rdob is None:
             errors.append((f"candidates.{c.name}", "vcm_rdob = true needs a [design.vcm_rdob] section"))
         if c.pzt_rdob and (p.design.pzt_rdob is None or c.stages != "dual"):
@@ -565,7 +806,7 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(str(path), [("(file)", f"malformed TOML: {exc}")]) from None
-    resolve_paths(data, path.parent)  # file names relative to the file that gives them
+    _resolve_files(data, path.parent)  # file names relative to the file that gives them
     base = data.pop("extends", None)
     if base is None:
         return data
@@ -581,6 +822,32 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     if not is_file:
         raise ProblemError(str(path), [("extends", f"no such problem file: {base}")])
     return _merge(_read_toml(base_path, seen + (base_path,)), data)
+
+
+def _resolve_file(spec: object, base_dir: Path) -> None:
+    """``spec["file"]`` made absolute, relative to ``base_dir``, when it is a path string."""
+    name = spec.get("file") if isinstance(spec, dict) else None
+    if isinstance(name, str):
+        try:
+            spec["file"] = str((base_dir / name).resolve())  # type: ignore[index]
+        except (OSError, ValueError):
+            pass
+
+
+def _resolve_files(data: dict, base_dir: Path) -> None:
+    """Make the file names of one file's parsed TOML absolute, relative to ``base_dir``,
+    in place: the RRO sequence, the plant model files and the candidates' controller
+    files. A value that is not a usable path string is left for the schema or the reader
+    to refuse."""
+    resolve_paths(data, base_dir)
+    plant = data.get("plant")
+    for key in ("vcm", "pzt"):
+        spec = plant.get(key) if isinstance(plant, dict) else None
+        _resolve_file(spec.get("model") if isinstance(spec, dict) else None, base_dir)
+    candidates = data.get("candidates")
+    for cand in candidates if isinstance(candidates, list) else ():
+        for key in ("vcm_controller", "pzt_controller"):
+            _resolve_file(cand.get(key) if isinstance(cand, dict) else None, base_dir)
 
 
 def read_problem_data(path: str | Path) -> dict:

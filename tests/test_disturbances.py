@@ -19,21 +19,21 @@ import scipy.io
 import scipy.linalg as sla
 import scipy.signal as sig
 import tomli_w
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dualservo.build import build
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.grids import variance_grid
 from dualservo.design.lti import freqresp
 from dualservo.design.plants import discretize
+from dualservo.pipeline import check_problem
+from dualservo.problem import ProblemError, load_problem, parse_problem, read_problem_data
 from dualservo.validation.bounds import benchmark_generalized_plant, nrro_h2_limit
 from dualservo.validation.disturbances import FilteredNoise, Noise, PsdNoise, generate
 from dualservo.validation.engine import simulate
 from dualservo.validation.metrics import case_metrics
 from dualservo.validation.spectral import integrate_variance, nrro_variance, nrro_weight, rro_harmonic_power
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
-from dualservo.build import build
-from dualservo.pipeline import check_problem
-from dualservo.problem import ProblemError, load_problem, parse_problem, read_problem_data
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "tests" / "reference" / "nss_disturbances_0f99d3e.npz"

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.grids import midway_grid, variance_grid
 from dualservo.design.lti import db
@@ -30,6 +31,7 @@ __all__ = [
     "candidate_constraints",
     "candidate_record",
     "summary_rows",
+    "published_comparison",
     "baseline_ratios",
 ]
 
@@ -174,6 +176,21 @@ def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: Loo
     }
 
 
+def published_comparison(published: Sequence, candidates: list[dict]) -> list[dict]:
+    """Each published figure beside ours: ``published`` items have ``source``,
+    ``configuration``, ``metric``, ``value``, ``candidate``, ``where`` (``"nominal"`` or
+    ``"worst_case"``) and ``differences``; ``ours`` is None where not measured."""
+    by_name = {c["name"]: c for c in candidates}
+    out = []
+    for fig in published:
+        c = by_name[fig.candidate]
+        ours = c["metrics" if fig.where == "nominal" else "worst_case"].get(fig.metric)
+        out.append({"source": fig.source, "configuration": fig.configuration, "metric": fig.metric,
+                    "published": fig.value, "candidate": fig.candidate, "where": fig.where, "ours": ours,
+                    "ratio": None if ours is None else ours / fig.value, "differences": fig.differences})
+    return out
+
+
 def summary_rows(candidates: list[dict]) -> list[dict]:
     """The CLI's summary table rows: each candidate's worst case and whether its constraints hold."""
     return [{"candidate": c["name"], "pes_3sigma_pct": c["worst_case"]["pes_3sigma_pct"],
@@ -181,11 +198,13 @@ def summary_rows(candidates: list[dict]) -> list[dict]:
              "constraints_held": all(x["satisfied"] for x in c["constraints"])} for c in candidates]
 
 
-def baseline_ratios(candidates: list[dict], baseline: str, *, pes_target: float = 0.9,
-                    rpe_target: float = 1.0) -> list[dict]:
+def baseline_ratios(candidates: list[dict], baseline: str, *, worst_pes_3sigma_ratio: float,
+                    rpe_pp_ratio: float) -> list[dict]:
     """Each candidate's worst-case PES3σ and nominal RPEpp against the baseline's, with
-    targets (measured figures, not constraints); a candidate unstable on some plant
-    meets none (a worst case over the stable plants only is no worst case)."""
+    the targets ``worst_pes_3sigma_ratio`` and ``rpe_pp_ratio`` [-] (measured figures, not
+    constraints); a candidate unstable on some plant meets none (a worst case over the
+    stable plants only is no worst case)."""
+    pes_target, rpe_target = worst_pes_3sigma_ratio, rpe_pp_ratio
     base = next(c for c in candidates if c["name"] == baseline)
     out = []
     for c in candidates:

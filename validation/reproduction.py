@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from dualservo.design.dualstage import DualStageDesign, LoopController
 from dualservo.design.filters import butterworth_bandpass, zero_phase_bandpass, zero_phase_lowpass
 from dualservo.design.grids import midway_grid
@@ -173,8 +174,8 @@ def figure_data(
 
     fig4 = {}
     for name, ctl in (("vcm", design.vcm), ("pzt", design.pzt)):
-        if not isinstance(ctl, LoopController):  # a given controller has no LQG/LTR target loop
-            continue
+        if not isinstance(ctl, LoopController):
+            continue  # none, or a given controller: no LQG/LTR loop to show
         ltr = ctl.ltr
         fig4[f"{name}_lqg_loop"] = freqresp(series(ltr.controller, ltr.dpm), f_hz)
         fig4[f"{name}_target"] = freqresp(ltr.target_loop, f_hz)

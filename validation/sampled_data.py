@@ -248,17 +248,19 @@ def simulate_sampled_data(
     n = pes_track.size
     if vcm_force.size != n * M or head_position_track.size != n * M:
         raise ValueError(f"the sub-step disturbances need {n * M} samples ({n} PES samples x {M})")
-    if case.pzt is None or case.vcm.multirate is None or case.pzt.multirate is None:
-        raise ValueError("simulate_sampled_data needs a dual-stage case whose plants have a multirate input")
-    d_open = modal_response(replace(case.vcm, multirate=None), vcm_force, h) + head_position_track
+    vcm, pzt = case.vcm, case.pzt
+    if not (isinstance(vcm, ModalPlant) and isinstance(pzt, ModalPlant)
+            and vcm.multirate is not None and pzt.multirate is not None):
+        raise ValueError("simulate_sampled_data needs a dual-stage case of modal plants with a multirate input")
+    d_open = modal_response(replace(vcm, multirate=None), vcm_force, h) + head_position_track
     zeros = np.zeros(n)
     dist = Disturbances(zeros, np.ascontiguousarray(d_open[::M]), -np.asarray(pes_track, float), zeros, zeros, dt,
                         zeros)
     res = simulate(design, [case], dist, period=period, saturate=False, record=1)
     uv, um = res.recorded["uv"][0], res.recorded["um"][0]
     k_end = uv.size
-    yv = intersample_outputs(_lift_m(case.vcm, dt, M), uv)
-    yp = intersample_outputs(_lift_m(case.pzt, dt, M), um)
+    yv = intersample_outputs(_lift_m(vcm, dt, M), uv)
+    yp = intersample_outputs(_lift_m(pzt, dt, M), um)
     y_c = yv + yp + d_open[:k_end * M]
     seen = res.recorded["pes"][0] + np.asarray(pes_track, float)[:k_end]
     consistency = float(np.max(np.abs(seen - y_c[::M])))
