@@ -4,36 +4,33 @@ protocol (docs/ieej2022.md), beside the published figures; and the time it takes
     python benchmarks/ieej2022_example.py [--cases 1,2,...]
 
 Reads problems/drives/ieej2022.toml (the drive, its cases, its disturbances) and
-problems/drives/ieej2022_example_controller.json (C_dv, C_dp, F_mv, F_mp) directly and
-builds everything with the design and validation modules: the plants lifted to the PES
-rate with the multirate filters folded in (design.multirate), the loop run at the PES
-rate by validation.engine.simulate, the head position between samples replayed at
-T_s/20 (validation.sampled_data).
-
-MERGE (drives as data): once the schema carries the keys this drive file marks NEW,
-`build_ieej2022` becomes dualservo.build's; until then it reads the TOML here.
+problems/drives/ieej2022_example_controller.json (C_dv, C_dp, F_mv, F_mp) through the
+problem schema (dualservo.build): the plants lifted to the PES rate with the multirate
+filters folded in (design.multirate), the example's controllers as a candidate's own;
+the loop run at the PES rate by validation.engine.simulate, the disturbances generated
+at T_s/20 and the head position between samples replayed (validation.sampled_data).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import control
 import numpy as np
 
+from dualservo.build import build
+from dualservo.datafiles import read_sequence
 from dualservo.design.dualstage import DualStageDesign
-from dualservo.design.given import GivenController, given_controller
 from dualservo.design.lti import series
 from dualservo.design.margins import Margins, margins
-from dualservo.design.multirate import MultirateInput
-from dualservo.design.plants import ModalPlant, Mode, PlantCase, discretize
-from dualservo.design.plantsets import vary
-from dualservo.disturbance_spec import DisturbancesSpec, SectionSpec, resolve_paths
+from dualservo.design.plants import PlantCase, discretize
+from dualservo.disturbance_spec import DisturbancesSpec, SectionSpec
+from dualservo.problem import parse_problem, read_problem_data
 from dualservo.validation.sampled_data import SampledDataRun, SubsampledNoise, simulate_sampled_data, subsampled_noise
 from dualservo.validation.stability import case_stability
 
@@ -66,21 +63,6 @@ def _four_digits(x: np.ndarray) -> np.ndarray:
     return np.array([float(f"{v:.4g}") for v in np.ravel(x)]).reshape(np.shape(x))
 
 
-def _ss(block: dict, input_scale: float = 1.0, *, port_rounding: bool = False) -> control.StateSpace:
-    """A controller block of the JSON file; its input scaled (m -> track: the pitch)."""
-    A, B, C, D = (np.asarray(block[k], float) for k in ("A", "B", "C", "D"))
-    if port_rounding:
-        A, B, C, D = (_four_digits(m) for m in (A, B, C, D))
-    return control.ss(A, B * input_scale, C, D * input_scale, block["sample_time_s"])
-
-
-def _given(block: dict, pitch_m: float, port_rounding: bool) -> GivenController:
-    """A feedback controller of the JSON file, its input from m to track (times the pitch)."""
-    c = _ss(block, pitch_m, port_rounding=port_rounding)
-    return given_controller(dt=block["sample_time_s"], A=np.asarray(c.A), B=np.asarray(c.B), C=np.asarray(c.C),
-                            D=np.asarray(c.D), source="ieej2022_example_controller.json")
-
-
 def _poly(sections: list[SectionSpec]) -> np.ndarray:
     """prod of (s + w) and (s^2 + 2 zeta w s + w^2), w = 2 pi f (drive file's sections)."""
     p = np.array([1.0])
@@ -90,55 +72,47 @@ def _poly(sections: list[SectionSpec]) -> np.ndarray:
     return p
 
 
-def build_ieej2022(path: Path = DRIVES / "ieej2022.toml", *, port_rounding: bool = False) -> Ieej2022:
-    """The drive, its nine cases, the example controller and the disturbance sources;
-    ``port_rounding``: the controller's matrices rounded to the port's 4 digits."""
-    data = tomllib.loads(path.read_text())
-    resolve_paths(data, path.parent)
-    dist = DisturbancesSpec.model_validate(data["disturbances"])  # the schema's [disturbances]
-    timing, drive = data["timing"], data["drive"]
-    dt = 60.0 / (timing["rpm"] * timing["sectors"])
-    pitch_m = drive["track_pitch_nm"] * 1e-9
-    ratio = timing["input_rate_ratio"]
+def build_ieej2022(path: Path = DRIVES / "ieej2022.toml", *, port_rounding: bool = False,
+                   workdir: Path | None = None) -> Ieej2022:
+    """The drive through the problem schema (``dualservo.build``): its nine cases with
+    the multirate filters folded in, the example controller as a candidate that brings
+    its own controllers (parallel structure, input in m), and its ``[disturbances]``.
 
-    def filt(spec: dict) -> control.StateSpace:
-        doc = json.loads((path.parent / spec["file"]).read_text())
-        block = doc
-        for part in spec["key"].split("."):
-            block = block[part]
-        return _ss(block, port_rounding=port_rounding)
+    ``port_rounding``: the controller's matrices rounded to the port's 4 digits (a copy
+    of the controller file written to ``workdir``, a temporary folder by default).
+    """
+    data = read_problem_data(path)
+    dist = DisturbancesSpec.model_validate(data.pop("disturbances"))
+    controllers = path.parent / "ieej2022_example_controller.json"
+    if port_rounding:
+        raw = json.loads(controllers.read_text())
+        for k, v in raw.items():
+            if k[:4] in ("Cdv_", "Cdp_", "Fmv_", "Fmp_") and k[-1] in "ABCD":
+                raw[k] = _four_digits(np.asarray(v, float)).tolist()
+        controllers = Path(tempfile.mkdtemp() if workdir is None else workdir) / controllers.name
+        controllers.write_text(json.dumps(raw))
+        for act, prefix in (("vcm", "Fmv_"), ("pzt", "Fmp_")):
+            data["plant"][act]["multirate_filter"] = {"file": str(controllers), "prefix": prefix}
 
-    v, p = data["plant"]["vcm"], data["plant"]["pzt"]
-    def modes(spec: dict) -> tuple[Mode, ...]:
-        return tuple(Mode(m["freq_hz"], m["damping"], m["gain"]) for m in spec["modes"])
+    def given(prefix: str) -> dict:
+        return {"file": str(controllers), "prefix": prefix, "input_unit": "m"}
 
-    vcm = ModalPlant("double_integrator", v["kv_m_per_s2_per_A"] / pitch_m, modes(v), v["mode_numerator"],
-                     multirate=MultirateInput(ratio, filt(v["multirate_filter"])))
-    pzt = ModalPlant("none", p["kp_track_per_V"], modes(p), p["mode_numerator"],
-                     multirate=MultirateInput(ratio, filt(p["multirate_filter"])))
-    ps = drive["plant_sets"]["nine_cases"]
-    cases = []
-    for pg in ps["pzt_gains"]:
-        for t, (vr, pr) in enumerate(zip(ps["vcm"]["rows"], ps["pzt"]["rows"])):
-            def pick(table: dict, row: list[int]) -> tuple[list[float], list[float], list[float]]:
-                n = len(table["freq_pct"][0])
-                sets = [table.get(k, [[0.0] * n]) for k in ("freq_pct", "damping_pct", "gain_pct")]
-                return sets[0][row[0] - 1], sets[1][row[1] - 1], sets[2][row[2] - 1]
-            vc = vary(vcm, *pick(ps["vcm"], vr))
-            pc = vary(pzt, *pick(ps["pzt"], pr), loop_gain=pg)
-            cases.append(PlantCase(f"case{len(cases) + 1}", vc, pc, meta={"temperature": t, "pzt_gain": pg}))
-    doc = json.loads((path.parent / "ieej2022_example_controller.json").read_text())
-    zero = control.ss([[0.0]], [[0.0]], [[0.0]], [[0.0]], dt)  # the parallel structure: no P_m_hat
-    design = DualStageDesign(dt, _given(doc["vcm"]["feedback"], pitch_m, port_rounding),
-                             _given(doc["pzt"]["feedback"], pitch_m, port_rounding), zero, name="ieej2022_example")
+    # A validation problem around the drive: its own [disturbances] are simulated here
+    # (validation.sampled_data), not by the PES-rate run, so the problem gets none.
+    data.update(schema=1, title="IEEJ 2022 benchmark: the example controller", kind="validation", validation={},
+                disturbances={}, plant_set={"use": "nine_cases"},
+                candidates=[{"name": "ieej2022_example", "role": "baseline", "pm_hat": "none",
+                             "vcm_controller": given("Cdv_"), "pzt_controller": given("Cdp_")}])
+    built = build(parse_problem(data, str(path)), str(path))
     sub, rro = dist.subsampled, dist.rro
     if sub is None or rro is None or rro.sequence_file is None or rro.at != "pes" or rro.sequence_unit != "nm":
         raise ValueError(f"{path}: the IEEJ drive needs [disturbances.subsampled] and an RRO sequence in nm at the PES")
     sources = tuple((s.at, SubsampledNoise(tuple(s.gain * _poly(s.numerator)), tuple(_poly(s.denominator)), s.seed,
                                            s.feedthrough))
                     for s in sub.sources)
-    seq = np.loadtxt(rro.sequence_file, comments="#")
-    return Ieej2022(dt, timing["sectors"], pitch_m, tuple(cases), design, sources, seq * 1e-9,
+    timing = built.problem.timing
+    return Ieej2022(built.dt, timing.sectors, built.problem.drive.track_pitch_nm * 1e-9, built.cases,
+                    built.candidates["ieej2022_example"], sources, read_sequence(rro.sequence_file) * 1e-9,
                     sub.steps_per_sample, sub.duration_s, sub.transient_s, sub.window_revolutions)
 
 

@@ -113,10 +113,13 @@ def plant_cases(
     pzt_table: VariationTable = VariationTable(),
     loop_gains: Sequence[float] = (1.0,),
     pzt_gains: Sequence[float] = (1.0,),
+    paired: bool = False,
 ) -> list[PlantCase]:
     """Every combination of the VCM variants, the PZT variants, the PZT gains and the
     loop gains (loop gain outermost, then PZT gain, then the VCM variant, then the PZT
-    variant innermost), the nominal plant first.
+    variant innermost), the nominal plant first. ``paired``: the VCM's variant ``i``
+    goes with the PZT's variant ``i`` only (one cause moving both actuators, as the IEEJ
+    2022 benchmark's temperature does), instead of every pair.
 
     ``loop_gains`` multiply both actuators, ``pzt_gains`` the PZT alone. A row of the
     VCM table is one "model"; with PZT variants each model number counts the pairs.
@@ -132,6 +135,9 @@ def plant_cases(
                               "vary loop gains (and PZT gains) only")
     v_rows = vcm_table.variants(len(vcm.modes))
     p_rows = pzt_table.variants(len(pzt.modes)) if pzt is not None else [((), (), ())]
+    if paired and pzt is not None and len(v_rows) != len(p_rows):
+        raise DesignError(f"paired variants need as many PZT variants as VCM variants, got {len(p_rows)} and "
+                          f"{len(v_rows)}")
     gains = [float(g) for g in loop_gains]
     pgains = [float(g) for g in pzt_gains]
     # the nominal plant first: loop gain 1 (and PZT gain 1) must lead when present
@@ -141,14 +147,13 @@ def plant_cases(
     cases = []
     for lg in gains:
         for pg in pgains:
-            idx = 0
-            for vr in v_rows:
-                for pr in p_rows:
-                    idx += 1
-                    v = vary(vcm, *vr, loop_gain=lg)
-                    p = None if pzt is None else vary(pzt, *pr, loop_gain=lg * pg)
-                    label = f"model{idx:02d}_gain{lg:.2f}" + (f"_pzt{pg:.2f}" if len(pgains) > 1 else "")
-                    cases.append(PlantCase(label, v, p, meta={"model": idx, "loop_gain": lg, "pzt_gain": pg}))
+            pairs = list(zip(v_rows, p_rows)) if paired and pzt is not None else [
+                (vr, pr) for vr in v_rows for pr in p_rows]
+            for idx, (vr, pr) in enumerate(pairs, start=1):
+                v = vary(vcm, *vr, loop_gain=lg)
+                p = None if pzt is None else vary(pzt, *pr, loop_gain=lg * pg)
+                label = f"model{idx:02d}_gain{lg:.2f}" + (f"_pzt{pg:.2f}" if len(pgains) > 1 else "")
+                cases.append(PlantCase(label, v, p, meta={"model": idx, "loop_gain": lg, "pzt_gain": pg}))
     return cases
 
 

@@ -28,6 +28,7 @@ from dualservo.design.filters import (
 from dualservo.design.given import GivenController, given_controller
 from dualservo.design.lqg_ltr import design_plant_model, lqg_ltr
 from dualservo.design.lti import gain as static_gain
+from dualservo.design.multirate import MultirateInput
 from dualservo.design.plants import (
     ModalPlant,
     Mode,
@@ -44,6 +45,7 @@ from dualservo.design.rdob import DisturbanceObserver, rdob_q_filter, relative_d
 from dualservo.drive_disturbances import problem_disturbances
 from dualservo.problem import (
     ControllerSpec,
+    MultirateFilterSpec,
     NamedPlantSet,
     PlantFileSpec,
     Problem,
@@ -122,8 +124,9 @@ def _finite_controller(c: LoopController, name: str) -> None:
         raise ValueError(f"the {name} controller (LQG/LTR, desired dynamics, notches, gain) is not finite")
 
 
-def _given(spec: ControllerSpec, dt: float, key: str) -> GivenController:
-    """A candidate's own controller (inline or from its file) at the PES sample time."""
+def _given(spec: ControllerSpec, dt: float, key: str, track_pitch_m: float) -> GivenController:
+    """A candidate's own controller (inline or from its file) at the PES sample time; an
+    input in m (``input_unit``) taken to track by the pitch."""
     fields = {k: getattr(spec, k) for k in ("sos", "gain", "num", "den", "A", "B", "C", "D")}
     source, sample_time = "inline", spec.dt_s
     if spec.file is not None:
@@ -150,8 +153,44 @@ def _given(spec: ControllerSpec, dt: float, key: str) -> GivenController:
         raise ProblemError("", [(f"{key}.dt_s", f"{sample_time:.9g} s is not the drive's PES sample time {dt:.9g} s (a "
                                  "controller at another rate must be resampled, or the drive's timing changed)")])
     gain_value = fields.pop("gain", None)
+    if spec.input_unit == "m":  # C(z) e_m = C(z) pitch e_track: the gain times the pitch
+        if fields.get("B") is not None and fields.get("D") is not None:
+            fields["B"] = np.asarray(fields["B"], float) * track_pitch_m
+            fields["D"] = np.asarray(fields["D"], float) * track_pitch_m
+        elif fields.get("num") is not None:
+            fields["num"] = np.asarray(fields["num"], float) * track_pitch_m
+        else:
+            gain_value = (1.0 if gain_value is None else gain_value) * track_pitch_m
     return given_controller(dt=dt, gain=1.0 if gain_value is None else gain_value, acts_on=spec.acts_on,
                             source=source, **fields)
+
+
+def _multirate(spec: MultirateFilterSpec | None, ratio: int, dt: float, key: str) -> MultirateInput | None:
+    """The multirate input of an actuator (``timing.input_rate_ratio`` > 1): its filter
+    read from its file and checked to run at ``T_s / ratio``."""
+    if ratio == 1:
+        return None
+    if spec is None:
+        return MultirateInput(ratio)
+    try:
+        arrays = read_arrays(spec.file)
+    except ValueError as exc:
+        raise ProblemError("", [(f"{key}.file", str(exc))]) from None
+    missing = [spec.prefix + k for k in "ABCD" if spec.prefix + k not in arrays]
+    if missing:
+        raise ProblemError("", [(f"{key}.file", f"{spec.file} has no {', '.join(missing)}")])
+    tu = dt / ratio
+    file_dt = arrays.get(spec.prefix + "dt_s")
+    for given, where in ((spec.dt_s, f"{key}.dt_s"), (None if file_dt is None else float(np.ravel(file_dt)[0]),
+                                                       f"{key}.file")):
+        if given is not None and abs(given - tu) > 1e-9 * tu:
+            raise ProblemError("", [(where, f"the filter's sample time {given:.9g} s is not T_s / input_rate_ratio = "
+                                     f"{tu:.9g} s")])
+    try:
+        A, B, C, D = (np.atleast_2d(np.asarray(arrays[spec.prefix + k], float)) for k in "ABCD")
+        return MultirateInput(ratio, control.ss(A, B, C, D, tu))
+    except ValueError as exc:
+        raise ProblemError("", [(f"{key}.file", f"{spec.file}: not a SISO state space: {exc}")]) from None
 
 
 def _file_plant(spec: PlantFileSpec, delay_s: float, ky: float, key: str) -> StatePlant:
@@ -206,7 +245,7 @@ def _plant_set(problem: Problem, vcm: ModalPlant, pzt: ModalPlant | None) -> tup
                                        pzt_spread=_spread(rnd.pzt), loop_gain_pct=rnd.loop_gain_pct,
                                        distribution=rnd.distribution))
     return tuple(plant_cases(vcm, pzt, vcm_table=_table(named.vcm), pzt_table=_table(named.pzt), loop_gains=gains,
-                             pzt_gains=named.pzt_gains))
+                             pzt_gains=named.pzt_gains, paired=named.pair_actuators))
 
 
 def _rdob(spec: RdobSpec, nominal: control.StateSpace, sectors: int, dt: float) -> DisturbanceObserver:
@@ -262,6 +301,8 @@ def build(problem: Problem, path: str = "<problem>") -> Built:
 
 def _build(problem: Problem) -> Built:
     dt = problem.timing.dt
+    ratio = problem.timing.input_rate_ratio
+    pitch_m = problem.drive.track_pitch_nm * 1e-9
     pv = problem.plant.vcm
     vcm_plant: Plant
     with _section("plant.vcm"):
@@ -274,6 +315,7 @@ def _build(problem: Problem) -> Built:
                 _modes(pv.modes),
                 pv.mode_numerator,
                 pv.input_delay(dt),
+                multirate=_multirate(pv.multirate_filter, ratio, dt, "plant.vcm.multirate_filter"),
             )
         vcm_zoh = discretize(vcm_plant, dt)
     pzt_plant: Plant | None = None
@@ -285,7 +327,9 @@ def _build(problem: Problem) -> Built:
                 pzt_plant = _file_plant(pp.model, pp.input_delay(dt), problem.ky_track_per_m, "plant.pzt.model")
             else:
                 pzt_plant = ModalPlant("static" if pp.static_term else "none", pp.kp_track_per_V,
-                                       _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt))
+                                       _modes(pp.modes), pp.mode_numerator, pp.input_delay(dt),
+                                       multirate=_multirate(pp.multirate_filter, ratio, dt,
+                                                            "plant.pzt.multirate_filter"))
             pzt_zoh = discretize(pzt_plant, dt)
 
     dv = problem.design.vcm
@@ -334,11 +378,11 @@ def _build(problem: Problem) -> Built:
         cv: LoopController | GivenController = vcm_controller
         if c.vcm_controller is not None:
             with _section(f"{key}.vcm_controller"):
-                cv = _given(c.vcm_controller, dt, f"{key}.vcm_controller")
+                cv = _given(c.vcm_controller, dt, f"{key}.vcm_controller", pitch_m)
         cm: LoopController | GivenController | None = pzt_controller if dual else None
         if dual and c.pzt_controller is not None:
             with _section(f"{key}.pzt_controller"):
-                cm = _given(c.pzt_controller, dt, f"{key}.pzt_controller")
+                cm = _given(c.pzt_controller, dt, f"{key}.pzt_controller", pitch_m)
         pm_hat = None  # parse_problem saw to [design.pzt] where the candidate needs it
         if dual:
             pm_hat = static_gain(0.0, dt) if c.pm_hat == "none" else pzt_nominal

@@ -91,8 +91,9 @@ class TimingSpec(_Strict):
 
     rpm: PositiveFloat = Field(7200.0, description="spindle speed [rev/min]")
     sectors: Annotated[int, Field(ge=1, le=MAX_SECTORS)] = Field(220, description="servo sectors per revolution [-]")
-    input_rate_ratio: Annotated[int, Field(ge=1)] = Field(
-        1, description="control-input rate over the PES rate, T_s/T_u [-]; the engine runs single rate (1)"
+    input_rate_ratio: Annotated[int, Field(ge=1, le=64)] = Field(
+        1, description="control-input rate over the PES rate, T_s/T_u [-]: the controller's output held over T_s, "
+        "the multirate filters at T_u, the plants lifted to T_s (design.multirate)"
     )
     sample_time_s: PositiveFloat | None = Field(
         None, description="PES sample time [s]; default 60/(rpm*sectors)"
@@ -158,6 +159,19 @@ class PlantFileSpec(_Strict):
     output_unit: Literal["m", "nm", "track"] = Field("m", description="the unit of the model's output")
 
 
+class MultirateFilterSpec(_Strict):
+    """The multirate filter ``F_m`` of an actuator: a discrete state space at the input
+    rate ``T_s / timing.input_rate_ratio``, between the held controller output and the
+    plant's hold (``docs/ieej2022.md``, "Loop timing"; ``design.multirate``)."""
+
+    file: str = Field(description="a .json, .npz or .mat file holding A, B, C, D (after `prefix`), relative to the "
+                      "TOML that names it")
+    prefix: str = Field("", description="the arrays' names in `file` start with this (say `Fmv_` for Fmv_A, ...)")
+    dt_s: PositiveFloat | None = Field(
+        None, description="its sample time [s], T_s / input_rate_ratio (also read from `file` as prefix + dt_s)"
+    )
+
+
 class VcmPlantSpec(_DelayedInput):
     """Full-order VCM model: eq. (1), ``K_V/s^2 + sum of modes`` with ``K_V = k_v k_y``, or
     the NSS benchmark's form without the double integrator (its first mode is the
@@ -171,13 +185,18 @@ class VcmPlantSpec(_DelayedInput):
     ky_track_per_m: PositiveFloat | None = Field(
         None, description="position measurement gain k_y [track/m]; default 1/track pitch of [drive]"
     )
-    mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
-        "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2"
+    mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2", "k_g_unit_dc"] = Field(
+        "g_wn2", description="mode numerator: g*wn^2 (eq. (1) as printed), K_V*g (NSS benchmark), K_V*g*wn^2, "
+        "K_V*g/|sum g_j/wn_j^2| (the modes' sum of DC gain K_V for any frequency variation)"
     )
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
     model: PlantFileSpec | None = Field(
         None, description="the full-order model from a file, in place of rigid_body, mode_numerator and modes "
         "(kv_m_per_s2_per_A still sets the nominal design model)"
+    )
+    multirate_filter: MultirateFilterSpec | None = Field(
+        None, description="the multirate filter at the input rate (timing.input_rate_ratio > 1); absent: the held "
+        "controller output goes to the hold unfiltered"
     )
 
 
@@ -188,12 +207,17 @@ class PztPlantSpec(_DelayedInput):
         description="gain K_p [track/V]: the static term, and the K of the k_g mode numerators"
     )
     static_term: bool = Field(True, description="the feedthrough K_p of eq. (2); false: the modes alone")
-    mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2"] = Field(
-        "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2"
+    mode_numerator: Literal["g_wn2", "k_g", "k_g_wn2", "k_g_unit_dc"] = Field(
+        "g_wn2", description="mode numerator: g*wn^2 (eq. (2) as printed), K_p*g, K_p*g*wn^2, K_p*g/|sum g_j/wn_j^2| "
+        "(the modes' sum of DC gain K_p for any frequency variation: the IEEJ 2022 benchmark's PZT)"
     )
     modes: list[ModeSpec] = Field(default_factory=list, description="resonances (Table 1)")
     model: PlantFileSpec | None = Field(
         None, description="the full-order model from a file, in place of static_term, mode_numerator and modes"
+    )
+    multirate_filter: MultirateFilterSpec | None = Field(
+        None, description="the multirate filter at the input rate (timing.input_rate_ratio > 1); absent: the held "
+        "controller output goes to the hold unfiltered"
     )
 
 
@@ -250,6 +274,10 @@ class NamedPlantSet(_Strict):
         [1.0], description="gain multipliers on the PZT alone, the first 1 [-]"
     )
     random: RandomSetSpec | None = Field(None, description="a random population instead of the tables")
+    pair_actuators: bool = Field(
+        False, description="the VCM's variant i with the PZT's variant i only (one cause moving both, as a "
+        "temperature), instead of every pair"
+    )
 
 
 class DriveSpec(_Strict):
@@ -532,6 +560,9 @@ class ControllerSpec(_Strict):
     acts_on: Literal["e", "pes"] = Field(
         "e", description="its input: e = -PES (the framework's sign), or the PES itself (its output is negated)"
     )
+    input_unit: Literal["track", "m"] = Field(
+        "track", description="the unit of its input: track, or m (converted with the drive's track pitch)"
+    )
 
     @model_validator(mode="after")
     def _one_source(self) -> ControllerSpec:
@@ -659,9 +690,23 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
     errors: list[tuple[str, str]] = []
     dt = p.timing.dt
     nyq = 0.5 / dt
-    if p.timing.input_rate_ratio != 1:
-        errors.append(("timing.input_rate_ratio", f"{p.timing.input_rate_ratio}: the engine runs the control input at "
-                       "the PES rate only (1); multirate input is not supported yet"))
+    ratio = p.timing.input_rate_ratio
+    for name, spec in (("plant.vcm", p.plant.vcm), ("plant.pzt", p.plant.pzt)):
+        if spec is None:
+            continue
+        if spec.multirate_filter is not None and ratio == 1:
+            errors.append((f"{name}.multirate_filter", "a multirate filter needs timing.input_rate_ratio > 1"))
+        if ratio == 1:
+            continue
+        if spec.model is not None:
+            errors.append((f"{name}.model", f"a multirate input (timing.input_rate_ratio = {ratio}) is lifted for a "
+                           "modal plant only; give the modes"))
+        if spec.input_delay(dt) != 0:
+            errors.append((f"{name}.input_delay_s", f"a multirate input (timing.input_rate_ratio = {ratio}) is lifted "
+                           "without input delay; put the delay in the multirate filter"))
+        if isinstance(spec, PztPlantSpec) and spec.static_term:
+            errors.append((f"{name}.static_term", f"a multirate input (timing.input_rate_ratio = {ratio}) needs a "
+                           "strictly proper plant: static_term = false"))
     if p.plant_set.use != "nominal" and p.plant_set.use not in p.drive.plant_sets:
         names = ", ".join(["nominal", *p.drive.plant_sets]) or "nominal"
         errors.append(("plant_set.use", f"no plant set {p.plant_set.use!r} in [drive.plant_sets]; "
@@ -836,14 +881,15 @@ def _resolve_file(spec: object, base_dir: Path) -> None:
 
 def _resolve_files(data: dict, base_dir: Path) -> None:
     """Make the file names of one file's parsed TOML absolute, relative to ``base_dir``,
-    in place: the RRO sequence, the plant model files and the candidates' controller
-    files. A value that is not a usable path string is left for the schema or the reader
+    in place: the RRO sequence, the plant model and multirate filter files and the
+    candidates' controller files. A value that is not a usable path string is left for the schema or the reader
     to refuse."""
     resolve_paths(data, base_dir)
     plant = data.get("plant")
     for key in ("vcm", "pzt"):
         spec = plant.get(key) if isinstance(plant, dict) else None
         _resolve_file(spec.get("model") if isinstance(spec, dict) else None, base_dir)
+        _resolve_file(spec.get("multirate_filter") if isinstance(spec, dict) else None, base_dir)
     candidates = data.get("candidates")
     for cand in candidates if isinstance(candidates, list) else ():
         for key in ("vcm_controller", "pzt_controller"):

@@ -158,7 +158,7 @@ def test_check_and_a_short_run(doc, tmp_path):
     ("drive.plant_sets.temps_x_pzt.vcm.damping_pct", [[-150.0] * 12], "drive.plant_sets.temps_x_pzt"),
     ("drive.plant_sets.temps_x_pzt.vcm.rows", [[1, 1, 4]], "drive.plant_sets.temps_x_pzt"),
     ("plant_set.use", "hot", "plant_set.use"),
-    ("timing.input_rate_ratio", 2, "timing.input_rate_ratio"),
+    ("timing.input_rate_ratio", 100, "timing.input_rate_ratio"),  # beyond the 64 the lifting is offered for
     ("plant.vcm.ky_track_per_m", 3.937e6, "plant.vcm.ky_track_per_m"),
     ("timing.sectors", 320, "disturbances.rro.sequence_file"),
     ("disturbances.rro.harmonics", [1, 150], "disturbances.rro.harmonics"),

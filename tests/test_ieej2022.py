@@ -83,3 +83,63 @@ def test_subsampled_sources_bad_input_keyed():
     with pytest.raises(ProblemError) as exc:
         drive_disturbances(spec, sectors=420, dt=1 / 50400, track_pitch_nm=52.697)
     assert [k for k, _ in exc.value.errors] == ["disturbances.subsampled"]
+
+
+def _drive_problem(**changes) -> dict:
+    """A validation problem around the IEEJ drive (as benchmarks/ieej2022_example.py builds
+    it), with dotted-key changes."""
+    from dualservo.problem import read_problem_data
+
+    path = ex.DRIVES / "ieej2022.toml"
+    data = read_problem_data(path)
+    data.pop("disturbances")
+    ctl = str(path.parent / "ieej2022_example_controller.json")
+    data.update(schema=1, title="t", kind="validation", validation={}, disturbances={}, plant_set={"use": "nine_cases"},
+                candidates=[{"name": "ex", "role": "baseline", "pm_hat": "none",
+                             "vcm_controller": {"file": ctl, "prefix": "Cdv_", "input_unit": "m"},
+                             "pzt_controller": {"file": ctl, "prefix": "Cdp_", "input_unit": "m"}}])
+    for key, value in changes.items():
+        cur = data
+        *head, last = key.split("__")
+        for k in head:
+            cur = cur[k]
+        cur[last] = value
+    return data
+
+
+@pytest.mark.parametrize("changes, expect", [
+    ({"timing__input_rate_ratio": 3}, "plant.vcm.multirate_filter.file"),      # F_mv is at T_s/2, not T_s/3
+    ({"timing__input_rate_ratio": 1}, "plant.vcm.multirate_filter"),           # a filter without a multirate input
+    ({"plant__pzt__static_term": True}, "plant.pzt.static_term"),              # lifting needs strictly proper
+    ({"plant__vcm__input_delay_s": 1e-6}, "plant.vcm.input_delay_s"),
+    ({"plant__vcm__multirate_filter": {"file": "nowhere.json"}}, "plant.vcm.multirate_filter.file"),
+    ({"plant__vcm__multirate_filter": {"file": str(ex.DRIVES / "ieej2022_example_controller.json"),
+                                       "prefix": "Fmv_", "dt_s": 1e-5}}, "plant.vcm.multirate_filter.dt_s"),
+])
+def test_bad_multirate_input_is_one_keyed_error(changes, expect):
+    from dualservo.build import build
+    from dualservo.problem import ProblemError, parse_problem
+
+    with pytest.raises(ProblemError) as exc:
+        build(parse_problem(_drive_problem(**changes), "ieej.toml"), "ieej.toml")
+    assert any(k == expect for k, _ in exc.value.errors), exc.value.errors
+
+
+def test_the_schema_builds_the_nine_cases_in_the_benchmarks_order():
+    from dualservo.build import build
+    from dualservo.problem import parse_problem
+
+    b = build(parse_problem(_drive_problem(), "ieej.toml"), "ieej.toml")
+    assert len(b.cases) == 9
+    lt, rt, ht = (b.cases[i] for i in range(3))  # cases 1-3: LT, RT, HT at PZT gain 1
+    assert lt.vcm.modes[0].freq_hz == pytest.approx(5300 * 1.04) and lt.pzt.modes[0].freq_hz == pytest.approx(
+        14800 * 1.06)
+    assert ht.vcm.modes[0].damping == pytest.approx(0.02 * 1.2) and ht.pzt.modes[0].freq_hz == pytest.approx(
+        14800 * 0.94)
+    # the PZT's DC gain is 1 m per unit in every temperature, times its gain 1, 1.05, 0.95
+    pitch_m = 52.697e-9
+    for case, g in ((lt, 1.0), (rt, 1.0), (ht, 1.0), (b.cases[3], 1.05), (b.cases[8], 0.95)):
+        dc = float(abs(case.pzt.response_s(np.array([1e-3]))[0])) * pitch_m
+        assert dc == pytest.approx(g, rel=1e-9), (case.label, dc)
+    # the lifted PES-rate plants: 32 VCM + 24 filter states, 16 PZT + 10 filter states, strictly proper
+    assert b.vcm_zoh.nstates == 56 and b.pzt_zoh.nstates == 26 and float(np.asarray(b.pzt_zoh.D).item()) == 0.0
