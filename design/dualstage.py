@@ -78,7 +78,8 @@ class DualStageDesign:
     vcm_dob: DisturbanceObserver | None = None
     pzt_dob: DisturbanceObserver | None = None
     name: str = ""
-    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+    # not an __init__ argument, so that dataclasses.replace gives the copy a cache of its own
+    _cache: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if (self.pzt is None) != (self.pm_hat is None):

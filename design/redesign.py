@@ -209,5 +209,5 @@ def with_numerator(
     new_q = replace(dob.q_filter, h=h)
     new_dob = replace(dob, q_filter=new_q)
     if loop == "vcm":
-        return replace(design, vcm_dob=new_dob, name=name, _cache={})
-    return replace(design, pzt_dob=new_dob, name=name, _cache={})
+        return replace(design, vcm_dob=new_dob, name=name)
+    return replace(design, pzt_dob=new_dob, name=name)

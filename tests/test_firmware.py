@@ -324,7 +324,7 @@ def test_rdob_with_its_own_numerator_is_exported_by_structure(built, n0):
 
     d = built.candidates[CAND]
     dob = replace(d.vcm_dob, q_filter=replace(d.vcm_dob.q_filter, h=zero_phase_lowpass(n0)))
-    other = replace(built, candidates={CAND: replace(d, vcm_dob=dob, _cache={})})
+    other = replace(built, candidates={CAND: replace(d, vcm_dob=dob)})
     q = firmware_blocks(filters_document(other))[0][CAND]["vcm_rdob_q"]
     assert (q.advance_q, q.advance_h, q.h_taps.size) == (24, n0, 2 * n0 + 1)
     f = np.linspace(1.0, 0.5 / built.dt, 2001)

@@ -7,6 +7,7 @@ redesigned around like the recipe's; bad input is one keyed error."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import control
@@ -185,3 +186,14 @@ def test_bad_controllers_are_one_keyed_error(tmp_path, given, key):
         check_problem(toml)
     keys = [k for k, _ in exc.value.errors]
     assert any(k.startswith(f"candidates.{base['name']}.{key}") or k.endswith(key) for k in keys), exc.value.errors
+
+
+def test_a_replaced_design_forms_its_own_controllers(recipe):
+    """dataclasses.replace gives the copy a cache of its own: without the RDOB its C_v is
+    the bare controller, though the original had formed C_v,eq of eq. (29)."""
+    b, cv, _ = recipe
+    base = b.candidates[b.baseline_name]
+    with_rdob = freqresp(base.vcm_controller(), F_HZ)
+    bare = replace(base, vcm_dob=None)
+    np.testing.assert_allclose(freqresp(bare.vcm_controller(), F_HZ), freqresp(cv, F_HZ), rtol=1e-12)
+    assert not np.allclose(with_rdob, freqresp(cv, F_HZ), rtol=1e-3)
