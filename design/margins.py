@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import control
 import numpy as np
@@ -91,12 +92,49 @@ def _refine(fun: Callable[[float], float], a: float, b: float) -> float:
     return brentq(fun, a, b, xtol=1e-10, rtol=1e-13, maxiter=200)
 
 
+def _refine_batched(
+    fun: Callable[[np.ndarray], np.ndarray], a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray
+) -> np.ndarray:
+    """The roots in every bracket ``[a_i, b_i]`` (``fa``, ``fb`` of opposite signs) at once:
+    the Illinois variant of regula falsi, each step one vectorised call of ``fun`` on the
+    brackets not yet converged, to the tolerances :func:`_refine` gives ``brentq``."""
+    a, b, fa, fb = (np.array(v, float) for v in (a, b, fa, fb))
+    x = np.where(fa == 0, a, b)
+    todo = (fa != 0) & (fb != 0) & (np.sign(fa) != np.sign(fb))
+    side = np.zeros(a.shape, int)  # which end was kept last time (Illinois halves its value)
+    for _ in range(200):
+        if not todo.any():
+            break
+        i = np.nonzero(todo)[0]
+        c = b[i] - fb[i] * (b[i] - a[i]) / (fb[i] - fa[i])
+        c = np.where((c > a[i]) & (c < b[i]), c, 0.5 * (a[i] + b[i]))
+        fc = np.asarray(fun(c), float)
+        left = np.sign(fc) == np.sign(fa[i])  # the root is in [c, b]
+        a[i], fa[i] = np.where(left, c, a[i]), np.where(left, fc, fa[i])
+        b[i], fb[i] = np.where(left, b[i], c), np.where(left, fb[i], fc)
+        # Illinois: halve the value at the end that stays twice running
+        fb[i] = np.where(left & (side[i] == 1), 0.5 * fb[i], fb[i])
+        fa[i] = np.where(~left & (side[i] == -1), 0.5 * fa[i], fa[i])
+        side[i] = np.where(left, 1, -1)
+        x[i] = c
+        done = (fc == 0) | (b[i] - a[i] <= 2 * (1e-10 + 1e-13 * np.abs(c)))
+        x[i] = np.where(fc == 0, c, x[i])
+        todo[i[done]] = False
+    return x
+
+
+def _solved(response: Callable[[np.ndarray], np.ndarray], fx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The crossings ``fx`` with ``L`` there (one call)."""
+    return fx, (np.asarray(response(fx)) if fx.size else np.zeros(0, complex))
+
+
 def margins(
     loop: control.StateSpace | Callable[[np.ndarray], np.ndarray],
     *,
     dt: float | None = None,
     f_min_hz: float = 1.0,
     grid_hz: np.ndarray | None = None,
+    refine: Literal["brent", "batched"] = "brent",
 ) -> Margins:
     """Gain and phase margins of a discrete SISO loop ``L``.
 
@@ -113,6 +151,11 @@ def margins(
     grid_hz : ndarray, optional
         Search grid; default :func:`margin_grid` with the loop's poles (state space)
         or the caller must pass one that resolves its resonances (callable).
+    refine : {"brent", "batched"}
+        How each bracketed crossing is solved: Brent's method crossing by crossing, or
+        every crossing at once by a vectorised regula falsi (Illinois) to the same
+        tolerances -- a few calls of ``loop`` on arrays instead of hundreds on single
+        points, for loops whose evaluation costs mostly its call.
 
     Returns
     -------
@@ -142,21 +185,30 @@ def margins(
         return complex(response(np.array([x]))[0])
 
     gain_x: list[Crossing] = []
-    lm = np.log(np.abs(H))
-    for i in np.nonzero(np.sign(lm[:-1]) * np.sign(lm[1:]) < 0)[0]:
-        fx = _refine(lambda x: np.log(abs(at(x))), f[i], f[i + 1])
-        pm = (np.degrees(np.angle(at(fx))) % 360.0) - 180.0
-        gain_x.append(Crossing(float(fx), float(pm)))
-
     phase_x: list[Crossing] = []
+    lm = np.log(np.abs(H))
     im = H.imag
-    for i in np.nonzero(np.sign(im[:-1]) * np.sign(im[1:]) < 0)[0]:
-        if H[i].real >= 0 and H[i + 1].real >= 0:
-            continue
-        fx = _refine(lambda x: at(x).imag, f[i], f[i + 1])
-        v = at(fx)
-        if v.real < 0:
-            phase_x.append(Crossing(float(fx), float(-20 * np.log10(abs(v)))))
+    gi = np.nonzero(np.sign(lm[:-1]) * np.sign(lm[1:]) < 0)[0]
+    pi = np.array([i for i in np.nonzero(np.sign(im[:-1]) * np.sign(im[1:]) < 0)[0]
+                   if not (H[i].real >= 0 and H[i + 1].real >= 0)], int)
+    if refine == "batched":
+        for fx, v in zip(*_solved(response, _refine_batched(lambda x: np.log(np.abs(response(x))), f[gi], f[gi + 1],
+                                                            lm[gi], lm[gi + 1]))):
+            gain_x.append(Crossing(float(fx), float((np.degrees(np.angle(v)) % 360.0) - 180.0)))
+        for fx, v in zip(*_solved(response, _refine_batched(lambda x: response(x).imag, f[pi], f[pi + 1],
+                                                            im[pi], im[pi + 1]))):
+            if v.real < 0:
+                phase_x.append(Crossing(float(fx), float(-20 * np.log10(abs(v)))))
+    else:
+        for i in gi:
+            fx = _refine(lambda x: np.log(abs(at(x))), f[i], f[i + 1])
+            pm = (np.degrees(np.angle(at(fx))) % 360.0) - 180.0
+            gain_x.append(Crossing(float(fx), float(pm)))
+        for i in pi:
+            fx = _refine(lambda x: at(x).imag, f[i], f[i + 1])
+            v = at(fx)
+            if v.real < 0:
+                phase_x.append(Crossing(float(fx), float(-20 * np.log10(abs(v)))))
     # At Nyquist a real rational loop is real: a crossing if it is negative there.
     v_nyq = at(nyq)
     at_nyq = any(abs(c.freq_hz - nyq) <= 1e-9 * nyq for c in phase_x)

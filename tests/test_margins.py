@@ -59,3 +59,21 @@ def test_lightly_damped_resonance_crossings_are_all_found():
 def test_callable_loop_needs_grid_and_dt():
     with pytest.raises(ValueError, match="dt and grid"):
         margins(lambda f: np.ones_like(f, dtype=complex))
+
+
+def test_batched_refinement_finds_what_brent_finds(built):
+    """refine="batched" (every crossing at once, regula falsi) gives Brent's crossings
+    and margins on the seed's loops with their RDOBs (dozens of crossings each)."""
+    from dualservo.design.plants import discretize
+
+    d = built.candidates[built.baseline_name]
+    pv, pm = discretize(built.vcm_plant, built.dt), discretize(built.pzt_plant, built.dt)
+    grid = d.margin_grid_hz(pv, pm)
+    for loop in d.loop_functions(pv, pm):
+        a = margins(loop, dt=built.dt, grid_hz=grid)
+        b = margins(loop, dt=built.dt, grid_hz=grid, refine="batched")
+        assert len(a.gain_crossings) == len(b.gain_crossings) and len(a.phase_crossings) == len(b.phase_crossings)
+        for x, y in zip(a.gain_crossings + a.phase_crossings, b.gain_crossings + b.phase_crossings):
+            assert y.freq_hz == pytest.approx(x.freq_hz, abs=1e-8) and y.margin == pytest.approx(x.margin, abs=1e-7)
+        for key, value in a.as_dict().items():
+            assert b.as_dict()[key] == pytest.approx(value, rel=1e-9, abs=1e-9), key
