@@ -39,3 +39,32 @@ def built():
     from dualservo.problem import load_problem
 
     return build(load_problem(ROOT / "problems" / "seed_reproduction.toml"))
+
+
+class ReducedRuns:
+    """Every bundled problem run at most once per session in the reduced configuration
+    of ``tests/regression_config.py``, the fixed-point analysis included: the constraint
+    regression (``test_regression.py``) and the firmware tests (``test_firmware_cmsis.py``)
+    read the same outputs, so the redesigns are not solved twice."""
+
+    def __init__(self, root: Path) -> None:
+        from dualservo.validation.cache import RunCache
+
+        self.root, self.cache, self._done = root, RunCache(), {}
+
+    def __call__(self, path: Path):
+        """``(outcome, folder)``: the run's Outcome and the folder holding its files."""
+        from dualservo.pipeline import run_problem
+        from tests.regression_config import reduced_problem
+
+        if path.stem not in self._done:
+            work = self.root / path.stem
+            work.mkdir(parents=True, exist_ok=True)
+            outcome = run_problem(reduced_problem(path, work), work / "out", jobs=2, cache=self.cache)
+            self._done[path.stem] = (outcome, work / "out" / path.stem)
+        return self._done[path.stem]
+
+
+@pytest.fixture(scope="session")
+def reduced_runs(tmp_path_factory) -> ReducedRuns:
+    return ReducedRuns(tmp_path_factory.mktemp("reduced_runs"))

@@ -14,19 +14,23 @@ import pytest
 import scipy.io
 import scipy.signal as sig
 
+from dualservo.design import cmsis
 from dualservo.design.fixed_point import (
     FIXED_POINT_BITS,
     FirmwareError,
     RdobBlock,
     SosBlock,
+    _to_delta,
     doc_response,
     firmware_blocks,
     fixed_point,
     unstable_sections,
 )
+from dualservo.design.loop import sensitivity
+from dualservo.design.lti import db
 from dualservo.export import filters_document
 from dualservo.firmware import c_header, mat_bytes, matlab_name
-from dualservo.validation.quantisation import _Quantised, quantisation_effects
+from dualservo.validation.quantisation import _Grid, _plant_responses, _Quantised, quantisation_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 CAND = "dual_stage_rdob"
@@ -94,21 +98,51 @@ def test_a_structure_that_does_not_match_its_tf_is_refused(doc):
 
 
 def test_fixed_point_within_half_a_step_of_the_double(blocks):
+    """CMSIS DF1 stages: every coefficient within half a step 2^(postShift - f) of the
+    double (CMSIS's sign of a1, a2), postShift 1 for stable sections with max|b| = 1;
+    delta sections: each coefficient within half a step of its own shift."""
     for fmt, bits in FIXED_POINT_BITS.items():
         for name, blk in blocks[CAND].items():
-            parts = [blk] if isinstance(blk, SosBlock) else [blk.q_den]
-            for sb in parts:
-                g, rows = sb.fixed(fmt)
-                assert abs(g.value - sb.gain) <= 2.0 ** (g.shift - bits) / 2, f"{name} gain, {fmt}"
-                for i, (row, fx) in enumerate(zip(sb.sections, rows, strict=True)):
-                    step = 2.0 ** (fx.shift - bits)
-                    err = np.max(np.abs(fx.value - row))
-                    assert err <= step / 2, (
-                        f"{name} section {i}, {fmt}: off by {err / step:.3f} steps"
-                    )
-                    assert np.max(np.abs(fx.q)) <= 2**bits - 1
-                    # |a1| < 2 and max|b| = 1: stored as Q14 / Q30
-                    assert fx.shift <= 2, f"{name} section {i}: shift {fx.shift}"
+            for sb in [blk] if isinstance(blk, SosBlock) else blk.dens:
+                for form in ("df1", "delta"):
+                    fx = sb.fixed(fmt, form)
+                    assert abs(fx.gain - sb.gain) <= 2.0 ** (fx.scale.shift - bits) / 2, f"{name} gain, {fmt}"
+                    st = fx.df1
+                    exact = sb.sections[list(st.index)] * np.array([1, 1, 1, -1, -1])
+                    step = 2.0 ** (st.post_shift - bits)
+                    err = np.max(np.abs(st.stages * step - exact), initial=0.0)
+                    assert err <= step / 2, f"{name} {fmt} {form}: DF1 stages off by {err / step:.3f} steps"
+                    assert st.post_shift == (1 if st.index else 0), f"{name}: postShift {st.post_shift}"
+                    assert np.max(np.abs(st.coeffs), initial=0) <= 2**bits - 1
+                    if fmt == "q15" and st.index:
+                        assert np.all(st.coeffs.reshape(-1, 6)[:, 1] == 0), "q15 stages are {b0, 0, b1, b2, a1, a2}"
+                    d = fx.delta
+                    if d.index:
+                        exact = _to_delta(sb.sections[list(d.index)])
+                        step = 2.0 ** (d.shifts - bits).astype(float)
+                        assert np.all(np.abs(d.coeffs * step - exact) <= step / 2), f"{name} {fmt}: delta coefficients"
+                assert sb.fixed(fmt, "df1").delta.index == ()
+                assert sb.fixed(fmt, "delta").delta.index == sb.near_one
+
+
+def test_delta_sections_keep_roots_near_one():
+    """The VCM LQG controller's zero pair (radius 0.99864 at 5.7 Hz, the seed design):
+    Q15 direct form puts a zero on z = 1 (its numerator's sum rounds to 0), the delta
+    section keeps the pair to 1e-4 of its distance from 1."""
+    r, theta = 0.998637, 2 * np.pi * 5.7 * 3.7879e-5
+    b = np.array([1.0, -2 * r * np.cos(theta), r * r])
+    blk = SosBlock("zeros", 1.0, 0, np.array([[*(b / np.max(np.abs(b))), -0.013, 0.0]]), "tf")
+    assert blk.near_one == (0,)
+    want = np.roots(blk.sections[0, :3])
+    for form, worst in (("df1", None), ("delta", 1e-4)):
+        got = np.roots(blk.coefficients("q15", form)[1][0, :3])
+        if worst is None:
+            assert np.min(np.abs(got - 1)) < 1e-9, f"direct form: zeros {got} expected to land on z = 1"
+        else:
+            rel = np.max(np.abs(np.sort_complex(got) - np.sort_complex(want))) / np.min(np.abs(want - 1))
+            assert rel < worst, f"delta form moves the zeros by {rel:.2e} of their distance from 1"
+    # leading terms about z = 1: the direct form's numerator gains an order
+    assert blk.dc_leading("q15", "df1")[0] == 1 and blk.dc_leading("q15", "delta")[0] == 0
 
 
 def test_fixed_point_rounds_to_nearest_and_saturates():
@@ -119,14 +153,17 @@ def test_fixed_point_rounds_to_nearest_and_saturates():
 
 
 def test_unstable_sections_are_flagged():
-    # poles at radius 0.999995 near 10 Hz: Q15 (Q14 storage) rounds a2 to 1, onto the unit circle
+    # poles at radius 0.999995 near 10 Hz: Q15 direct form (postShift 1) rounds a2 to 1, onto
+    # the unit circle; the delta section keeps them inside
     r, theta = 0.999995, 2 * np.pi * 10 * 3.7879e-5
     blk = SosBlock(
         "resonator", 1.0, 0, np.array([[1.0, 0.0, 0.0, -2 * r * np.cos(theta), r * r]]), "tf"
     )
-    flagged = unstable_sections(blk, "q15")
+    flagged = unstable_sections(blk, "q15", "df1")
     assert flagged and flagged[0]["pole_radius"] < 1 <= flagged[0]["pole_radius_quantised"]
-    assert not unstable_sections(blk, "q31")
+    assert not unstable_sections(blk, "q31", "df1")
+    assert not unstable_sections(blk, "q15", "delta")
+    assert abs(blk.pole_radii("q15", "delta")[0] - r) < 1e-7
 
 
 # --------------------------------------------------------------------------- filters.mat
@@ -159,6 +196,27 @@ def test_mat_round_trips_with_the_same_blocks_and_coefficients(doc):
     assert np.shape(m["candidates"][CAND]["vcm_notches"]["sos"]) == (5, 6)
 
 
+def test_mat_biquad_filter_arrays_reproduce_every_block(doc, blocks):
+    """SOSMatrix / ScaleValues (what dsp.BiquadFilter takes) give each block's filters.json
+    response: prod of the sections times the scale values, the delay on top."""
+    m = scipy.io.loadmat(io.BytesIO(mat_bytes(doc, problem="seed_reproduction")), simplify_cells=True)
+    dt = doc["sample_time_s"]
+    f = np.linspace(1.0, 0.5 / dt, 2001)
+    for name, blk in blocks[CAND].items():
+        got = m["candidates"][CAND][name]
+        if isinstance(blk, RdobBlock):
+            assert np.atleast_2d(got["q_den_SOSMatrix"]).shape == (len(blk.q_den.sections), 6)
+            continue
+        sos, scale = np.atleast_2d(got["SOSMatrix"]), np.ravel(got["ScaleValues"])
+        assert sos.shape == (len(blk.sections), 6) and scale.size == len(blk.sections) + 1
+        assert np.all(sos[:, 3] == 1.0), f"{name}: a0 must be 1"
+        _, h = sig.sosfreqz(sos, worN=f, fs=1 / dt)
+        h = h * np.prod(scale) * np.exp(-2j * np.pi * f * dt * blk.delay_samples)
+        ref = doc_response(doc["candidates"][CAND][name], f)
+        err = np.max(np.abs(h - ref)) / np.max(np.abs(ref))
+        assert err < 1e-8, f"{name}: SOSMatrix/ScaleValues off the filters.json response by {err:.2e}"
+
+
 def test_matlab_names_are_identifiers():
     taken: set[str] = set()
     assert matlab_name("vcm_notches", taken) == "vcm_notches"
@@ -184,42 +242,67 @@ def test_header_holds_the_python_coefficients(doc, blocks):
     text = c_header(doc, problem="seed_reproduction")
     assert text == c_header(doc, problem="seed_reproduction"), "filters.h is not deterministic"
     assert "#include <stdint.h>" in text and "seed_reproduction" in text
-    assert "y[n]   = b0 x[n] + b1 x[n-1] + b2 x[n-2] - a1 y[n-1] - a2 y[n-2]" in text
+    assert "y[n] = b0 x[n] + b1 x[n-1] + b2 x[n-2] - a1 y[n-1] - a2 y[n-2]" in text
+    assert "NEGATIVES of the double arrays' a1, a2" in text, "the header must state CMSIS's sign of a1, a2"
     blk = blocks[CAND]["vcm_notches"]
     ident = f"ds_{CAND}_vcm_notches"
     np.testing.assert_array_equal(_header_array(text, ident + "_sos"), blk.sections.ravel())
+    # a float literal of the shortest repr reads back as the same float32
+    f32 = _header_array(text, ident + "_df1_f32_coeffs").astype(np.float32)
+    np.testing.assert_array_equal(f32, blk.f32_stages().ravel())
     for fmt in FIXED_POINT_BITS:
-        _, rows = blk.fixed(fmt)
-        np.testing.assert_array_equal(
-            _header_array(text, f"{ident}_sos_{fmt}"), np.ravel([r.q for r in rows])
-        )
+        fx = blk.fixed(fmt, "df1")
+        np.testing.assert_array_equal(_header_array(text, f"{ident}_df1_{fmt}_coeffs"), fx.df1.coeffs)
+        assert f"#define {ident.upper()}_DF1_{fmt.upper()}_POST_SHIFT {fx.df1.post_shift}" in text
+        assert f"{ident}_{fmt}_scale_fract = {fx.scale.q}" in text
+    # the VCM controller's zero pair near z = 1: delta sections beside the CMSIS stages
+    lqg = blocks[CAND]["vcm_lqg"]
+    ident = f"ds_{CAND}_vcm_lqg"
+    assert lqg.near_one and f"#define {ident.upper()}_DELTA_SECTIONS {len(lqg.near_one)}" in text
+    for fmt in FIXED_POINT_BITS:
+        d = lqg.fixed(fmt).delta
+        np.testing.assert_array_equal(_header_array(text, f"{ident}_delta_{fmt}_coeffs"), d.coeffs.ravel())
+        np.testing.assert_array_equal(_header_array(text, f"{ident}_delta_{fmt}_shifts"), d.shifts.ravel())
     # the RDOB Q keeps its structure: no 245-coefficient polynomial, a 49-tap q filter
     assert f"#define DS_{CAND.upper()}_VCM_RDOB_Q_PERIOD 220" in text
     assert _header_array(text, f"ds_{CAND}_vcm_rdob_q_q_taps").size == 49
+    assert _header_array(text, f"ds_{CAND}_vcm_rdob_q_q_fir_q15_coeffs").size == 50  # padded to even
 
 
 C_PROGRAM = r"""
 #include <stdio.h>
 #include "filters.h"
-#define N 64
+#define N 256
 #define V(x) ds_dual_stage_rdob_vcm_notches_##x
 #define P(x) ds_dual_stage_rdob_pzt_notches_##x
+#define L(x) ds_dual_stage_rdob_vcm_lqg_##x
+#define LM(x) DS_DUAL_STAGE_RDOB_VCM_LQG_##x
+#define PM(x) DS_DUAL_STAGE_RDOB_PZT_NOTCHES_##x
 int main(void)
 {
     double sf[DS_DUAL_STAGE_RDOB_VCM_NOTCHES_SECTIONS][4] = {{0}};
-    int16_t s15[DS_DUAL_STAGE_RDOB_PZT_NOTCHES_SECTIONS][4] = {{0}};
-    int32_t s31[DS_DUAL_STAGE_RDOB_PZT_NOTCHES_SECTIONS][4] = {{0}};
+    int16_t s15[4 * PM(DF1_Q15_NUM_STAGES)] = {0};
+    int32_t s31[4 * PM(DF1_Q31_NUM_STAGES)] = {0};
+    int32_t d15[2 * LM(DELTA_SECTIONS)] = {0}, d31[2 * LM(DELTA_SECTIONS)] = {0};
+    unsigned r = 12345u;
     for (int n = 0; n < N; n++) {
+        r = r * 1103515245u + 12345u;
+        int v = (int)((r >> 16) & 0x7ff) - 1024;         /* +-1024: 1/32 of Q15 full scale */
+        int16_t x15 = (int16_t)(n == 0 ? 8192 : v);
+        int32_t x31 = (int32_t)x15 * 65536;
         double y = n == 0 ? 1.0 : 0.0;
-        int16_t y15 = n == 0 ? 3277 : 0;              /* 0.1 in Q15 */
-        int32_t y31 = n == 0 ? 214748365 : 0;         /* 0.1 in Q31 */
         for (int i = 0; i < DS_DUAL_STAGE_RDOB_VCM_NOTCHES_SECTIONS; i++)
             y = ds_sos_step_f64(V(sos)[i], sf[i], y);
-        for (int i = 0; i < DS_DUAL_STAGE_RDOB_PZT_NOTCHES_SECTIONS; i++) {
-            y15 = ds_sos_step_q15(P(sos_q15)[i], P(shift_q15)[i], s15[i], y15);
-            y31 = ds_sos_step_q31(P(sos_q31)[i], P(shift_q31)[i], s31[i], y31);
-        }
-        printf("%.17g %d %ld\n", y, (int)y15, (long)y31);
+        int16_t y15 = ds_biquad_df1_q15_step(P(df1_q15_coeffs), PM(DF1_Q15_NUM_STAGES), PM(DF1_Q15_POST_SHIFT),
+                                             s15, x15);
+        int32_t y31 = ds_biquad_df1_q31_step(P(df1_q31_coeffs), PM(DF1_Q31_NUM_STAGES), PM(DF1_Q31_POST_SHIFT),
+                                             s31, x31);
+        int16_t e15 = ds_delta_q15_step(L(delta_q15_coeffs), L(delta_q15_shifts), LM(DELTA_SECTIONS), d15, x15);
+        int32_t e31 = ds_delta_q31_step(L(delta_q31_coeffs), L(delta_q31_shifts), LM(DELTA_SECTIONS), d31, x31);
+        int16_t g15 = ds_scale_q15(x15, L(q15_scale_fract), L(q15_scale_shift));
+        int32_t g31 = ds_scale_q31(x31, L(q31_scale_fract), L(q31_scale_shift));
+        printf("%.17g %d %ld %d %ld %d %ld %d %ld\n", y, (int)y15, (long)y31, (int)e15, (long)e31, (int)g15,
+               (long)g31, (int)x15, (long)x31);
     }
     return 0;
 }
@@ -227,37 +310,26 @@ int main(void)
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
-def test_header_compiles_and_its_filters_match_sosfilt(doc, blocks, tmp_path):
+def test_header_compiles_and_its_steps_are_the_reference_steps(doc, blocks, tmp_path):
+    """filters.h compiles as strict C99; its f64 step is sosfilt's, and its Q15 / Q31
+    DF1, delta and scale steps compute the bits of design/cmsis.py's reference steps
+    (which tests/test_firmware_cmsis.py holds to CMSIS-DSP's own C)."""
     (tmp_path / "filters.h").write_text(c_header(doc, problem="seed_reproduction"))
     (tmp_path / "main.c").write_text(C_PROGRAM)
     exe = tmp_path / "main"
     cc = subprocess.run(
-        [
-            "gcc",
-            "-std=c99",
-            "-Wall",
-            "-Wextra",
-            "-pedantic",
-            "-Werror",
-            "-O1",
-            str(tmp_path / "main.c"),
-            "-o",
-            str(exe),
-        ],
+        ["gcc", "-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "-O2", str(tmp_path / "main.c"), "-o",
+         str(exe)],
         capture_output=True,
         text=True,
     )
     assert cc.returncode == 0, cc.stderr
     out = np.array(
-        [
-            line.split()
-            for line in subprocess.run(
-                [str(exe)], capture_output=True, text=True, check=True
-            ).stdout.splitlines()
-        ],
+        [line.split() for line in subprocess.run([str(exe)], capture_output=True, text=True, check=True
+                                                 ).stdout.splitlines()],
         float,
     )
-    impulse = np.zeros(64)
+    impulse = np.zeros(len(out))
     impulse[0] = 1.0
 
     def sos(sections):
@@ -265,12 +337,40 @@ def test_header_compiles_and_its_filters_match_sosfilt(doc, blocks, tmp_path):
 
     ref = sig.sosfilt(sos(blocks[CAND]["vcm_notches"].sections), impulse)
     assert np.max(np.abs(out[:, 0] - ref)) < 1e-12, "double SOS differs from sosfilt"
-    pzt = blocks[CAND]["pzt_notches"]
-    for col, fmt, amp, scale in ((1, "q15", 3277, 2.0**15), (2, "q31", 214748365, 2.0**31)):
-        ref = sig.sosfilt(sos(pzt.coefficients(fmt)[1]), impulse * amp / scale)
-        err = np.max(np.abs(out[:, col] / scale - ref)) * scale
-        # one rounding per section and sample, through the sections' gains: a few LSB
-        assert err < 8, f"{fmt} SOS differs from sosfilt of its coefficients by {err:.1f} LSB"
+    x15, x31 = out[:, 7].astype(np.int64), out[:, 8].astype(np.int64)
+    pzt, lqg = blocks[CAND]["pzt_notches"], blocks[CAND]["vcm_lqg"]
+    d15, d31 = lqg.fixed("q15").delta, lqg.fixed("q31").delta
+    s15, s31 = lqg.fixed("q15").scale, lqg.fixed("q31").scale
+    want = {
+        1: cmsis.biquad_df1_q15(pzt.fixed("q15", "df1").df1.coeffs, pzt.fixed("q15", "df1").df1.post_shift, x15),
+        2: cmsis.biquad_df1_q31(pzt.fixed("q31", "df1").df1.coeffs, pzt.fixed("q31", "df1").df1.post_shift, x31),
+        3: cmsis.delta_q15(d15.coeffs.ravel(), d15.shifts.ravel(), x15),
+        4: cmsis.delta_q31(d31.coeffs.ravel(), d31.shifts.ravel(), x31),
+        5: cmsis.scale_q15(x15, int(s15.q), s15.shift),
+        6: cmsis.scale_q31(x31, int(s31.q), s31.shift),
+    }
+    for col, ref in want.items():
+        bad = np.flatnonzero(out[:, col].astype(np.int64) != ref)
+        assert not bad.size, f"column {col}: the C step and the reference differ at n={bad[:5]}"
+
+
+def test_delta_step_follows_its_coefficients():
+    """The integer delta step of the VCM controller's zero-pair section tracks the
+    double-precision section with the same (Q15) coefficients to a few LSB of the
+    output, on an impulse and a noise input: the integer arithmetic (16 guard bits,
+    int32 states) is the delta form, not a different filter."""
+    r, theta = 0.998637, 2 * np.pi * 5.7 * 3.7879e-5
+    b = np.array([1.0, -2 * r * np.cos(theta), r * r])
+    blk = SosBlock("zeros", 1.0, 0, np.array([[*(b / np.max(np.abs(b))), -0.013, 0.0]]), "tf")
+    d = blk.fixed("q15").delta
+    rng = np.random.default_rng(5)
+    x = np.round(rng.normal(0, 2000, 4000)).astype(np.int64)
+    x[0] = 16384
+    got = cmsis.delta_q15(d.coeffs.ravel(), d.shifts.ravel(), x).astype(float)
+    s = blk.coefficients("q15", "delta")[1]
+    want = sig.sosfilt(np.column_stack([s[:, :3], np.ones(1), s[:, 3:]]), x.astype(float))
+    err = np.max(np.abs(got - want))
+    assert err < 4, f"integer delta step off its coefficients' double-precision response by {err:.1f} LSB"
 
 
 # --------------------------------------------------------------------------- quantisation effects
@@ -297,10 +397,40 @@ def test_quantisation_effects_are_finite_and_q31_is_transparent(effects):
         assert abs(change["gain_margin_db"]) < 1e-4 and abs(change["phase_margin_deg"]) < 1e-3, loop
     assert not q31["unstable_sections"]
     assert all(b["comb_stable"] for b in q15["blocks"].values() if "comb_stable" in b)
-    # Q15 cannot hold the VCM LQG controller's zero pair at ~8 Hz (radius 0.99864): its
-    # numerator sums to ~2e-6 at DC, below a Q14 step, and the low-frequency |S| moves by dB
-    assert q15["blocks"]["vcm_lqg"]["sensitivity_change_db"] > 1.0
-    assert q15["sensitivity_max_change_at_hz"] < 20.0
+    # Q15 direct form cannot hold the VCM LQG controller's zero pair at 5.7 Hz (radius
+    # 0.99864): its numerator sums to ~2e-6 at DC, below a Q14 step, so a zero lands on
+    # z = 1, cancels the integrator, and the low-frequency |S| moves by 15 dB
+    df1 = res["q15_df1"]
+    assert df1["blocks"]["vcm_lqg"]["sensitivity_change_at_1hz_db"] > 10.0
+    assert df1["sensitivity_max_change_at_hz"] < 20.0
+    assert not df1["stability_kept_all_plants"] and df1["characteristic_change_at_dc"] >= 1
+    # the delta sections keep it: |S| at 1 Hz within 0.1 dB on every case, stability kept
+    assert q15["sensitivity_change_at_1hz_db_all_plants"] < 0.1
+    assert q15["stability_kept_all_plants"] and q31["stability_kept_all_plants"]
+
+
+def test_plant_set_figures_are_exact_where_they_claim(built, doc):
+    """On one grid, the plant-set peak of |S_q| (found among the points a bound leaves)
+    is the brute-force maximum over every case and frequency, the |S| change at 1 Hz
+    likewise, and the Rouche bound lies above the exact max |Phi_q/Phi - 1|."""
+    d, dt = built.candidates[CAND], built.dt
+    fw, docs = firmware_blocks(doc)[0][CAND], doc["candidates"][CAND]
+    f = np.concatenate([[1.0], np.geomspace(1.5, 0.5 / dt, 3000)])
+    pv_cases, pm_cases = _plant_responses(built.cases, f, dt)
+    grid = _Grid(f, pv_cases[0], pm_cases[0], pv_cases, pm_cases)
+    c0 = _Quantised(d, fw, docs, "float", frozenset()).controllers(f)
+    for fmt, form in (("q15", "delta"), ("q15", "df1"), ("q31", "df1")):
+        cq = _Quantised(d, fw, docs, fmt, frozenset(fw), form).controllers(f)
+        got = grid.plant_set(c0).quantised(cq, 0)
+        s0 = sensitivity(c0["cv"], pv_cases, c0["cm"], pm_cases, c0["pm_hat"])
+        sq = sensitivity(cq["cv"], pv_cases, cq["cm"], pm_cases, cq["pm_hat"])
+        assert got["peak_db"] == pytest.approx(float(np.max(db(sq))), abs=1e-9), f"{fmt} {form} peak"
+        assert got["low_change_db"] == pytest.approx(float(np.max(np.abs(db(sq[:, 0]) - db(s0[:, 0])))), abs=1e-9)
+        phi = np.abs(cq["vcm_comb"] * cq["pzt_comb"] * s0 / (c0["vcm_comb"] * c0["pzt_comb"] * sq) - 1)
+        assert got["characteristic_bound"] >= np.max(phi) - 1e-12, f"{fmt} {form}: the bound is below the value"
+        if got["characteristic"] is not None:
+            assert got["characteristic"] == pytest.approx(float(np.max(phi)), rel=1e-9)
+
 
 
 def test_no_quantisation_reproduces_the_design(built, doc, blocks):

@@ -8,21 +8,17 @@ import json
 
 import pytest
 
-from dualservo.pipeline import run_problem
-from dualservo.validation.cache import RunCache
-from tests.regression_config import FIGURES, REFERENCE_DIR, RTOL, problem_paths, reduced_problem, summarise
-
-CACHE = RunCache()
+from tests.regression_config import FIGURES, REFERENCE_DIR, RTOL, problem_paths, summarise
 
 
 @pytest.mark.parametrize("path", problem_paths(), ids=lambda p: p.stem)
-def test_problem_against_its_reference(path, tmp_path):
+def test_problem_against_its_reference(path, reduced_runs):
     ref_file = REFERENCE_DIR / f"{path.stem}.json"
     assert ref_file.is_file(), f"no reference for {path.name}: run python -m tests.make_references"
     ref = json.loads(ref_file.read_text())
-    outcome = run_problem(reduced_problem(path, tmp_path), tmp_path / "out", jobs=2, cache=CACHE, quantisation=False)
+    outcome, out = reduced_runs(path)  # shared with tests/test_firmware_cmsis.py (conftest.py)
     assert outcome.status in (0, 1), outcome.errors
-    got = summarise(json.loads((tmp_path / "out" / path.stem / "result.json").read_text()))
+    got = summarise(json.loads((out / "result.json").read_text()))
     assert set(got["candidates"]) == set(ref["candidates"])
     for name, r in ref["candidates"].items():
         g = got["candidates"][name]
