@@ -17,8 +17,10 @@ from dualservo.redesign import run_redesign
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
 from dualservo.validation.disturbances import generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
+from dualservo.validation.quantisation_report import with_quantisation
+from dualservo.validation.quantised_loops import QUANTISED_REVOLUTIONS, quantised_closed_loops
 from dualservo.validation.report import plotly_js_path
-from dualservo.validation.study import disturbance_model
+from dualservo.validation.study import disturbance_model, make_disturbances
 
 __all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
 
@@ -112,6 +114,18 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
                 quantisation_key(built.candidates, filters, **q_args),
                 lambda: quantisation_effects(built.candidates, filters, **q_args))
         timings["quantisation"] = time.perf_counter() - t
+        spec = built.problem.validation
+        if spec is None:
+            result["quantisation"]["closed_loop_note"] = "no [validation]: the quantised loops are not simulated"
+        else:
+            t = time.perf_counter()
+            short = spec.model_copy(update={"revolutions": min(spec.revolutions, QUANTISED_REVOLUTIONS)})
+            period = built.problem.timing.sectors
+            result["quantisation"]["closed_loop"] = quantised_closed_loops(
+                built.candidates, filters, built.cases, make_disturbances(short, built.dt, period),
+                period=period, stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate)
+            timings["quantisation_closed_loop"] = time.perf_counter() - t
+        html_text = with_quantisation(html_text, result["quantisation"])
     timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])
     failed |= any(not c["pass"] for c in result.get("seed_checks", []))
