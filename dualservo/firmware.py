@@ -297,6 +297,9 @@ def _emit_taps(lines: list[str], ident: str, taps: np.ndarray) -> None:
         fx = fixed_point(taps, bits)
         lines.append(_int_array(_C_TYPES[fmt], f"{ident}_fir_{fmt}_coeffs", fir_coefficients(fx, fmt), bits, 8))
         lines.append(f"static const int8_t {ident}_taps_shift_{fmt} = {fx.shift};")
+        # the integers' own gain bound: arm_fir's output can reach sum|q| 2^-f of full scale
+        lines.append(f"/*   {fmt}: sum|coeffs| * 2^-{bits} = {float(np.sum(np.abs(fx.q))) * 2.0**-bits:.4g} "
+                     f"(arm_fir_{fmt}'s gain bound before the 2^shift). */")
 
 
 def _emit_scalar(lines: list[str], ident: str, value: float) -> None:
