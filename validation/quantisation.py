@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.fixed_point import (
@@ -514,6 +515,27 @@ def quantisation_effects(
 
     Only coefficient quantisation: signal round-off and overflow are not modelled.
     """
+    # one BLAS thread: the work is element-wise over the grid and small matrix products,
+    # which extra threads only slow down (they spin; measured 3.9 s of CPU instead of 1.7)
+    with threadpool_limits(1):
+        return _effects(designs, filters_doc, vcm_plant=vcm_plant, pzt_plant=pzt_plant, cases=cases, dt=dt,
+                        period=period, baseline=baseline, peak_sensitivity_limit_db=peak_sensitivity_limit_db,
+                        with_margins=with_margins)
+
+
+def _effects(
+    designs: Mapping[str, DualStageDesign],
+    filters_doc: dict,
+    *,
+    vcm_plant: ModalPlant,
+    pzt_plant: ModalPlant | None,
+    cases: Sequence[PlantCase],
+    dt: float,
+    period: int,
+    baseline: str,
+    peak_sensitivity_limit_db: float | None,
+    with_margins: bool,
+) -> dict:
     fw_all, refused = firmware_blocks(filters_doc, strict=False)
     pv_sys = discretize(vcm_plant, dt)
     pm_sys = discretize(pzt_plant, dt) if pzt_plant is not None else None
