@@ -118,7 +118,6 @@ def _refine_batched(
         side[i] = np.where(left, 1, -1)
         x[i] = c
         done = (fc == 0) | (b[i] - a[i] <= 2 * (1e-10 + 1e-13 * np.abs(c)))
-        x[i] = np.where(fc == 0, c, x[i])
         todo[i[done]] = False
     return x
 
