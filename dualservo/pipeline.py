@@ -19,7 +19,10 @@ from dualservo.reuse import MARKER, inputs_digest, marker_bytes, reusable
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
 from dualservo.validation.disturbances import generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
+from dualservo.validation.quantisation_report import with_quantisation
+from dualservo.validation.quantised_loops import QUANTISED_REVOLUTIONS, quantised_closed_loops
 from dualservo.validation.report import plotly_js_path
+from dualservo.validation.study import make_disturbances
 
 __all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
 
@@ -129,6 +132,18 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
                 quantisation_key(built.candidates, filters, **q_args),
                 lambda: quantisation_effects(built.candidates, filters, **q_args))
         timings["quantisation"] = time.perf_counter() - t
+        spec = built.problem.validation
+        if spec is None or built.disturbances is None:
+            result["quantisation"]["closed_loop_note"] = "no [validation]: the quantised loops are not simulated"
+        else:
+            t = time.perf_counter()
+            period = built.problem.timing.sectors
+            dist = make_disturbances(built.disturbances, min(spec.revolutions, QUANTISED_REVOLUTIONS), built.dt, period)
+            result["quantisation"]["closed_loop"] = quantised_closed_loops(
+                built.candidates, filters, built.cases, dist,
+                period=period, stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate)
+            timings["quantisation_closed_loop"] = time.perf_counter() - t
+        html_text = with_quantisation(html_text, result["quantisation"])
     timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])
     failed |= any(not c["pass"] for c in result.get("seed_checks", []))
