@@ -30,6 +30,7 @@ __all__ = [
     "dc_gain",
     "spectral_radius",
     "db",
+    "zoh_integrals",
 ]
 
 def as_ss(sys: control.StateSpace | control.TransferFunction | float, dt: float) -> control.StateSpace:
@@ -74,6 +75,16 @@ def freqresp(sys: control.StateSpace, f_hz: ArrayLike) -> NDArray[np.complex128]
     if ny == 1 and nu == 1:
         return out[:, 0, 0]
     return out
+
+
+def zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(e^{A t}, int_0^t e^{A s} ds B)`` by one matrix exponential (Van Loan)."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A * t
+    M[:n, n:] = B * t
+    E = sla.expm(M)
+    return E[:n, :n], E[:n, n:]
 
 
 def unit_delay(dt: float) -> control.StateSpace:

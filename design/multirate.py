@@ -31,7 +31,8 @@ from typing import Literal
 
 import control
 import numpy as np
-import scipy.linalg as sla
+
+from dualservo.design.lti import zoh_integrals
 
 __all__ = ["MultirateInput", "lift", "composite_at_input_rate"]
 
@@ -67,16 +68,6 @@ class MultirateInput:
             raise ValueError("the multirate filter must be a SISO discrete-time system")
 
 
-def _zoh(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(e^{A t}, int_0^t e^{A s} ds B)`` by one block exponential (Van Loan)."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n] = A * t
-    M[:n, n:] = B * t
-    E = sla.expm(M)
-    return E[:n, :n], E[:n, n:]
-
-
 def composite_at_input_rate(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, dt: float, multirate: MultirateInput
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -99,7 +90,7 @@ def composite_at_input_rate(
     """
     R = multirate.ratio
     tu = dt / R
-    Phi, Gam = _zoh(A, B, tu)
+    Phi, Gam = zoh_integrals(A, B, tu)
     n = A.shape[0]
     f = multirate.input_filter
     if f is None:
@@ -178,7 +169,7 @@ def lift(
     x_of_z = np.hstack([np.eye(n), np.zeros((n, nz - n))])
     # ZOH integrals over tau = j T_s/(M R), j = 0 .. M-1, from the one of the smallest
     # step: (Phi, Gam)_{j+1} = (Phi_1 Phi_j, Phi_1 Gam_j + Gam_1), exact in exact arithmetic.
-    step = _zoh(A, B, dt / (M * R))
+    step = zoh_integrals(A, B, dt / (M * R))
     subs = [(np.eye(n), np.zeros((n, 1)))]
     for _ in range(1, M):
         subs.append((step[0] @ subs[-1][0], step[0] @ subs[-1][1] + step[1]))

@@ -14,7 +14,7 @@ import control
 import numpy as np
 import scipy.linalg as sla
 
-from dualservo.design.lti import pure_delay
+from dualservo.design.lti import pure_delay, zoh_integrals
 from dualservo.design.multirate import MultirateInput, lift
 
 __all__ = [
@@ -264,16 +264,6 @@ def continuous_ss(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     )
 
 
-def _zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(e^{At}, int_0^t e^{As} ds B)`` by one matrix exponential (Van Loan)."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n] = A * t
-    M[:n, n:] = B * t
-    E = sla.expm(M)
-    return E[:n, :n], E[:n, n:]
-
-
 def discretize(plant: Plant, dt: float) -> control.StateSpace:
     """Exact zero-order-hold discretisation at ``dt`` [s], input delay included; a modal
     plant with a multirate input (``plant.multirate``) lifted to ``dt``
@@ -323,7 +313,7 @@ def discretize(plant: Plant, dt: float) -> control.StateSpace:
         d, theta = d + 1, 0.0
     elif np.isclose(theta, 0.0):
         theta = 0.0
-    Phi, Gam = _zoh_integrals(A, B, dt)
+    Phi, Gam = zoh_integrals(A, B, dt)
     if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam))):
         if isinstance(plant, StatePlant):
             raise ValueError(f"the ZOH model at T = {dt:g} s is not finite: exp(A T) overflows (the largest "
@@ -338,8 +328,8 @@ def discretize(plant: Plant, dt: float) -> control.StateSpace:
         if d == 0:
             return sys
         return control.series(pure_delay(d, dt), sys)
-    Phi_a, Gam0 = _zoh_integrals(A, B, dt - theta)
-    _, Gam_t = _zoh_integrals(A, B, theta)
+    Phi_a, Gam0 = zoh_integrals(A, B, dt - theta)
+    _, Gam_t = zoh_integrals(A, B, theta)
     Gam1 = Phi_a @ Gam_t
     # At a sampling instant the delayed held input is u(k-1), so the feedthrough of the
     # PZT's static gain reads the stored past input: y(k) = C x(k) + D u(k-1), exactly.
