@@ -36,7 +36,7 @@ case of the seed design's plant set.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -69,6 +69,8 @@ __all__ = [
     "CaseMargins",
     "MarginSet",
     "margin_set",
+    "PlantSetResponses",
+    "plant_set_responses",
 ]
 
 Loop = Literal["vcm", "pzt", "pes"]
@@ -79,8 +81,8 @@ XTOL_HZ = 1e-10
 RTOL = 1e-13
 MAX_STEPS = 200
 # a crossing function (log|L|, or Im L / |L|) this close to 0 is 0 to the responses' accuracy
-# (at slopes of 0.01-0.1 a hertz it puts the crossing within 1e-10 Hz)
-FTOL = 1e-12
+# (at slopes of 0.01-0.1 a hertz it puts the crossing within 1e-8 Hz)
+FTOL = 1e-10
 # frequencies a vectorised Hessenberg solve takes at a time
 CHUNK = 4096
 
@@ -186,7 +188,7 @@ def _check_points(poles: np.ndarray, dt: float) -> np.ndarray:
     return np.unique(f[(f >= 1.0) & (f <= nyq)])
 
 
-def siso_response(sys: control.StateSpace, *, rtol: float = 1e-10) -> SisoResponse:
+def siso_response(sys: control.StateSpace, *, rtol: float = 1e-8) -> SisoResponse:
     """A fast evaluator of ``sys``'s frequency response (see :class:`SisoResponse`).
 
     The pole-residue form is used when it agrees with the Hessenberg solve to ``rtol``
@@ -198,7 +200,10 @@ def siso_response(sys: control.StateSpace, *, rtol: float = 1e-10) -> SisoRespon
     sys : control.StateSpace
         Discrete SISO system.
     rtol : float
-        Agreement the pole-residue form must reach [-].
+        Agreement the pole-residue form must reach [-]. 1e-8 relative on a loop moves a
+        gain margin by 1e-7 dB and a crossing by well under 1e-5 Hz; the MIMO LQG
+        controllers (eigenvector condition ~1e5) reach 1e-8 to 1e-9, the cheap-control
+        SISO LQG blocks (~1e7) only 1e-6 and take the Hessenberg solve.
     """
     dt = float(sys.dt)
     A, B, C, D = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
@@ -228,16 +233,24 @@ def siso_response(sys: control.StateSpace, *, rtol: float = 1e-10) -> SisoRespon
 @dataclass(frozen=True)
 class SeriesResponse:
     """The product of :class:`SisoResponse` blocks (a controller in series form, each
-    block evaluated on its own realisation, which keeps each well conditioned)."""
+    block evaluated on its own realisation, which keeps each well conditioned), times
+    ``closed_form`` where the controller gives its response as a function (a
+    :class:`design.feedback.DecoupledController`), whose poles ``closed_form_poles``
+    the search grid resolves."""
 
     blocks: tuple[SisoResponse, ...]
+    closed_form: Callable[[np.ndarray], np.ndarray] | None = None
+    closed_form_poles: np.ndarray | None = None
 
     @property
     def poles(self) -> np.ndarray:
-        return np.concatenate([b.poles for b in self.blocks]) if self.blocks else np.zeros(0, complex)
+        parts = [b.poles for b in self.blocks]
+        if self.closed_form_poles is not None:
+            parts.append(self.closed_form_poles)
+        return np.concatenate(parts) if parts else np.zeros(0, complex)
 
     def __call__(self, f_hz: np.ndarray) -> np.ndarray:
-        out = np.ones(np.shape(f_hz), complex)
+        out = np.ones(np.shape(f_hz), complex) if self.closed_form is None else self.closed_form(f_hz)
         for b in self.blocks:
             out *= b(f_hz)
         return out
@@ -253,6 +266,10 @@ def _controller_response(design: DualStageDesign, which: Literal["vcm", "pzt"]) 
     :class:`design.dualstage.LoopController` (LQG, desired dynamics, each notch,
     shaping, gain), else as one block."""
     ctl = design.vcm if which == "vcm" else design.pzt
+    evaluator = getattr(ctl, "response_evaluator", None)
+    if evaluator is not None:  # a controller that gives its response in closed form
+        sys = design.bare_controller(which)
+        return SeriesResponse((), evaluator(), np.linalg.eigvals(np.asarray(sys.A, float)) if sys.nstates else None)
     if isinstance(ctl, LoopController):
         dt = design.dt
         blocks = [ctl.ltr.controller, ctl.desired, *(notch_bank((n,), dt) for n in ctl.notches)]
@@ -618,15 +635,16 @@ class _BaseLoops:
     def on_grid(self, f: np.ndarray) -> np.ndarray:
         """``(n_base, n_f)``: every base loop on ``f``, each plant and controller response once."""
         r = self.ctrl(f)
-        pv = np.array([m(f) for m in self.vcm])
+        pv = [m(f) for m in self.vcm]
+        pm = [m(f) for m in self.pzt]
         out = np.empty((self.code.size, f.size), complex)
         for i, (code, v, m, rho) in enumerate(zip(self.code, self.v, self.m, self.rho)):
             if code == 0:
                 out[i] = r["cv"] * pv[v]
             elif code == 1:
-                out[i] = r["cm"] * self.pzt[m](f)
+                out[i] = r["cm"] * pm[m]
             else:
-                out[i] = r["cv"] * pv[v] * (1 + r["pm_hat"] * r["cm"]) + rho * r["cm"] * self.pzt[m](f)
+                out[i] = r["cv"] * pv[v] * (1 + r["pm_hat"] * r["cm"]) + rho * r["cm"] * pm[m]
         return out
 
 
@@ -830,3 +848,49 @@ def _margins(gain_x: list[Crossing], phase_x: list[Crossing]) -> Margins:
     p = min(gain_x, key=lambda c: abs(c.margin)) if gain_x else None
     return Margins(g.margin if g else nan, g.freq_hz if g else nan, p.margin if p else nan,
                    p.freq_hz if p else nan, tuple(phase_x), tuple(gain_x))
+
+
+@dataclass(frozen=True)
+class PlantSetResponses:
+    """A design's closed loops over a plant set on a grid, each response evaluated once.
+
+    Attributes
+    ----------
+    f_hz : (n_f,) ndarray
+        The grid [Hz].
+    sensitivity : (n_cases, n_f) complex ndarray
+        ``S = 1 / (1 + L_pes)``, eq. (8) with the RDOBs (the PES per unit output disturbance).
+    pzt_displacement : (n_cases, n_f) complex ndarray
+        ``T_ym = -P_m C_m S``, the PZT displacement per unit output disturbance (zeros
+        for single stage).
+    vcm_plant : (n_cases, n_f) complex ndarray
+        ``P_v`` of each case (the force disturbance enters through it).
+    """
+
+    f_hz: np.ndarray
+    sensitivity: np.ndarray
+    pzt_displacement: np.ndarray
+    vcm_plant: np.ndarray
+
+
+def plant_set_responses(design: DualStageDesign, cases: Sequence[PlantCase], dt: float,
+                        f_hz: np.ndarray) -> PlantSetResponses:
+    """The sensitivity and the PZT's share of every case of ``cases`` on ``f_hz`` [Hz]:
+    the controllers once, each distinct plant once, loop gains as scalars (as
+    :func:`margin_set`)."""
+    with threadpool_limits(1):
+        f = np.asarray(f_hz, float)
+        ctrl = controller_responses(design)
+        r = ctrl(f)
+        vd, vi, vg = _distinct([c.vcm for c in cases])
+        pv = np.array([zoh_response(p, dt)(f) for p in vd])[vi] * vg[:, None]
+        if not design.dual_stage:
+            s = 1 / (1 + r["cv"][None] * pv)
+            return PlantSetResponses(f, s, np.zeros_like(s), pv)
+        if any(c.pzt is None for c in cases):
+            raise ValueError("a dual-stage design's plant set needs a PZT model in every case")
+        pd, pi, pg = _distinct([c.pzt for c in cases])  # type: ignore[misc]
+        pm = np.array([zoh_response(p, dt)(f) for p in pd])[pi] * pg[:, None]
+        lm = r["cm"][None] * pm
+        s = 1 / (1 + r["cv"][None] * pv * (1 + r["pm_hat"] * r["cm"])[None] + lm)
+        return PlantSetResponses(f, s, -lm * s, pv)
