@@ -96,8 +96,8 @@ class SisoResponse:
     eigen-decomposition of ``A``, O(n) a frequency; ``"hessenberg"``: a solve a
     frequency on the Hessenberg form ``A = Q H Q'`` (Laub, IEEE TAC 26 (1981) 407, as
     SLICOT's ``TB05AD`` that python-control calls), O(n^2), when the eigenvectors are
-    too ill-conditioned for the pole-residue form (the cheap-control LQG blocks of the
-    VCM loop, eigenvector condition ~1e7, would lose seven digits); ``"static"``: ``D``.
+    too ill-conditioned for the pole-residue form (a Jordan block: the rigid body's
+    double pole at 1, a nominal inverse's poles at 0); ``"static"``: ``D``.
 
     Attributes
     ----------
@@ -202,8 +202,8 @@ def siso_response(sys: control.StateSpace, *, rtol: float = 1e-8) -> SisoRespons
     rtol : float
         Agreement the pole-residue form must reach [-]. 1e-8 relative on a loop moves a
         gain margin by 1e-7 dB and a crossing by well under 1e-5 Hz; the MIMO LQG
-        controllers (eigenvector condition ~1e5) reach 1e-8 to 1e-9, the cheap-control
-        SISO LQG blocks (~1e7) only 1e-6 and take the Hessenberg solve.
+        controllers (eigenvector condition ~1e5) and the seed's cheap-control LQG blocks
+        (~3e7) reach 1e-9 to 1e-8, a Jordan block does not and takes the Hessenberg solve.
     """
     dt = float(sys.dt)
     A, B, C, D = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))

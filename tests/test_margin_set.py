@@ -83,13 +83,15 @@ def test_loop_gain_is_a_scalar_on_the_response(seed_set):
 def test_siso_response_on_controllers_and_a_jordan_block(seed_set):
     b, d = seed_set
     ctl = d.vcm
-    # the cheap-control LQG block: eigenvector condition ~1e7, pole-residue would be off
-    lqg = siso_response(ctl.ltr.controller)
-    assert lqg.method == "hessenberg"
     integ = control.ss([[1.0, b.dt], [0.0, 1.0]], [[0.0], [1.0]], [[1.0, 0.0]], [[0.0]], b.dt)  # a Jordan block at 1
+    assert siso_response(integ).method == "hessenberg"
+    # the cheap-control LQG block (eigenvector condition ~3e7): pole-residue to its check (1e-8), Hessenberg
+    # when asked for more
+    assert siso_response(ctl.ltr.controller).method == "pole_residue"
+    assert siso_response(ctl.ltr.controller, rtol=1e-10).method == "hessenberg"
     # the DOB's P_n^-1 has a double zero at z = 1 (0.186 (z - 1)^2 / z^2): at 1 Hz its
     # realisation's rounding alone moves it 3e-9 (SLICOT's value is 6e-9 from the exact)
-    for sys, tol in ((ctl.ltr.controller, 1e-9), (ctl.ss(), 1e-9), (d.bare_controller("pzt"), 1e-9), (integ, 1e-9),
+    for sys, tol in ((ctl.ltr.controller, 1e-8), (ctl.ss(), 1e-8), (d.bare_controller("pzt"), 1e-8), (integ, 1e-9),
                      (d.vcm_dob.inverse, 2e-8)):
         f = _band(b.dt, np.linalg.eigvals(np.asarray(sys.A)))
         err = _relerr(siso_response(sys)(f), freqresp(sys, f))
@@ -97,7 +99,7 @@ def test_siso_response_on_controllers_and_a_jordan_block(seed_set):
     f = np.linspace(1, 13000, 3000)
     cr, ref = controller_responses(d)(f), d.responses(f)
     for key in ("cv", "cm", "pm_hat"):
-        assert _relerr(cr[key], ref[key]) < 1e-9, key
+        assert _relerr(cr[key], ref[key]) < 1e-8, key
 
 
 def _fast_loops(design, case, dt):
