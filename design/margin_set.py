@@ -83,8 +83,8 @@ MAX_STEPS = 200
 # a crossing function (log|L|, or Im L / |L|) this close to 0 is 0 to the responses' accuracy
 # (at slopes of 0.01-0.1 a hertz it puts the crossing within 1e-8 Hz)
 FTOL = 1e-10
-# frequencies a vectorised Hessenberg solve takes at a time
-CHUNK = 4096
+# matrix entries a vectorised Hessenberg solve holds at a time (frequencies x n^2)
+CHUNK = 2**20
 
 
 # --------------------------------------------------------------------------- responses
@@ -150,8 +150,9 @@ def _hessenberg_response(H: np.ndarray, b: np.ndarray, c: np.ndarray, d: float, 
         return d + c[0] * x0 + c[1] * x1
     out = np.empty(z.shape, complex)
     diag = np.arange(n)
-    for s in range(0, z.size, CHUNK):
-        zz = z[s : s + CHUNK]
+    chunk = max(64, CHUNK // (n * n))  # a chunk's matrices ~16 MB: in cache, not in swap
+    for s in range(0, z.size, chunk):
+        zz = z[s : s + chunk]
         M = np.broadcast_to(-H[:, :, None], (n, n, zz.size)).astype(complex)
         M[diag, diag, :] += zz
         x = np.broadcast_to(b[:, None].astype(complex), (n, zz.size)).copy()
@@ -170,7 +171,7 @@ def _hessenberg_response(H: np.ndarray, b: np.ndarray, c: np.ndarray, d: float, 
         for k in range(n - 1, -1, -1):
             acc = x[k] - np.einsum("jm,jm->m", M[k, k + 1 :], x[k + 1 :]) if k < n - 1 else x[k]
             x[k] = acc / M[k, k]
-        out[s : s + CHUNK] = c @ x + d
+        out[s : s + chunk] = c @ x + d
     return out
 
 
@@ -188,7 +189,7 @@ def _check_points(poles: np.ndarray, dt: float) -> np.ndarray:
     return np.unique(f[(f >= 1.0) & (f <= nyq)])
 
 
-def siso_response(sys: control.StateSpace, *, rtol: float = 1e-8) -> SisoResponse:
+def siso_response(sys: control.StateSpace, *, rtol: float = 1e-7) -> SisoResponse:
     """A fast evaluator of ``sys``'s frequency response (see :class:`SisoResponse`).
 
     The pole-residue form is used when it agrees with the Hessenberg solve to ``rtol``
@@ -200,10 +201,11 @@ def siso_response(sys: control.StateSpace, *, rtol: float = 1e-8) -> SisoRespons
     sys : control.StateSpace
         Discrete SISO system.
     rtol : float
-        Agreement the pole-residue form must reach [-]. 1e-8 relative on a loop moves a
-        gain margin by 1e-7 dB and a crossing by well under 1e-5 Hz; the MIMO LQG
-        controllers (eigenvector condition ~1e5) and the seed's cheap-control LQG blocks
-        (~3e7) reach 1e-9 to 1e-8, a Jordan block does not and takes the Hessenberg solve.
+        Agreement the pole-residue form must reach [-]. 1e-7 relative on a loop moves a
+        gain margin by 1e-6 dB and a crossing by well under 1e-4 Hz; the seed's
+        cheap-control LQG blocks (eigenvector condition ~3e7) reach 3e-9, the MIMO LQG
+        of design.feedback 2e-9 to 5e-8 (on a dense grid, not only the check points), a
+        Jordan block does not and takes the Hessenberg solve.
     """
     dt = float(sys.dt)
     A, B, C, D = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
@@ -215,6 +217,10 @@ def siso_response(sys: control.StateSpace, *, rtol: float = 1e-8) -> SisoRespons
     if n == 0:
         return SisoResponse(dt, "static", e, e, np.zeros((0, 0)), np.zeros(0), np.zeros(0), d)
     A, B, C = A.reshape(n, n), B.reshape(n, 1), C.reshape(1, n)
+    # a diagonal similarity first (LAPACK's balancing, without permutation): the MIMO
+    # LQG's eigenvector condition drops from ~1e6 to ~30 with it
+    A, T = sla.matrix_balance(A, permute=False)
+    B, C = B / np.diag(T)[:, None], C * np.diag(T)[None, :]
     Hh, Q = sla.hessenberg(A, calc_q=True)
     lam, V = np.linalg.eig(A)
     hess = SisoResponse(dt, "hessenberg", lam, e, Hh, (Q.T @ B)[:, 0], (C @ Q)[0], d)
