@@ -161,8 +161,11 @@ def _metrics(m: PesMetrics | None) -> dict:
 
 
 def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: LoopMargins,
-                     constraints: list[dict]) -> dict:
-    """One candidate of result.json (schema 1) from its evaluation, margins and constraints."""
+                     constraints: list[dict], *, worst_margins: dict | None = None,
+                     flags: list[str] | None = None) -> dict:
+    """One candidate of result.json (schema 1) from its evaluation, margins and
+    constraints; ``worst_margins`` and ``flags`` as :mod:`validation.margin_checks`
+    gives them."""
     return {
         "name": name,
         "role": role,
@@ -171,6 +174,8 @@ def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: Loo
         "metrics": _metrics(ev.nominal),
         "worst_case": _metrics(ev.worst),
         "plants": len(ev.stability),
+        "worst_margins": worst_margins or {},
+        "flags": flags or [],
         "constraints": constraints,
         "unstable_cases": ev.unstable_cases,
     }
