@@ -24,9 +24,16 @@ from dualservo.validation.judge import (
     published_comparison,
     summary_rows,
 )
+from dualservo.validation.margin_checks import plant_set_checks, worst_margins
 from dualservo.validation.seed_report import render_seed_report
 from dualservo.validation.seed_study import AsWritten, seed_study
-from dualservo.validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep_record
+from dualservo.validation.study import (
+    CandidateEvaluation,
+    disturbance_model,
+    evaluate_candidate,
+    make_disturbances,
+    seed_sweep_record,
+)
 from dualservo.validation.study_report import render_validation_report
 
 __all__ = ["KindResult", "Judged", "judge_candidates", "run_study", "run_seed_reproduction"]
@@ -78,7 +85,12 @@ def judge_candidates(built: Built, designs: dict[str, DualStageDesign], timings:
     limits = [(c.name, c.limit) for c in p.constraints]
     extra = frequency_values or {}
     constraints = {name: candidate_constraints(limits, ev, extra.get(name)) for name, ev in evals.items()}
-    candidates = [candidate_record(c.name, c.role, evals[c.name], margins[c.name], constraints[c.name])
+    t = time.perf_counter()
+    simulated = {name: {k: m.nrpe_3sigma_pct for k, m in ev.metrics.items()} for name, ev in evals.items()}
+    checks = plant_set_checks(designs, built.cases, built.dt, disturbance_model(spec), p.timing.sectors, simulated)
+    timings["plant_set_checks"] = time.perf_counter() - t
+    candidates = [candidate_record(c.name, c.role, evals[c.name], margins[c.name], constraints[c.name],
+                                   worst_margins=checks[c.name][0], flags=checks[c.name][1])
                   for c in p.candidates]
     return Judged(evals, margins, constraints, candidates)
 
@@ -146,7 +158,9 @@ def run_seed_reproduction(built: Built, path: str, timings: dict, *, jobs: int =
     for c in p.candidates:
         ev = CandidateEvaluation(c.name, study.stability[c.name])  # stability only: nothing simulated
         cons = candidate_constraints([], ev)
-        candidates.append(candidate_record(c.name, c.role, ev, study.with_rdob[c.name], cons))
+        candidates.append(candidate_record(c.name, c.role, ev, study.with_rdob[c.name], cons,
+                                           worst_margins=worst_margins(built.candidates[c.name], built.cases,
+                                                                       built.dt)))
         summary.append({"candidate": c.name, "stable": ev.stable, "constraints_held": cons[0]["satisfied"]})
     result = {
         "seed_checks": [c.as_dict() for c in study.checks],
