@@ -46,6 +46,9 @@ def _tf_block(sys: control.StateSpace, **extra) -> dict:
 
 
 def _loop_blocks(prefix: str, c: LoopController) -> dict:
+    if not isinstance(c, LoopController):  # a controller given by its realisation (design.feedback)
+        return {f"{prefix}_controller": _ss_block(c.ss(), input="e" if prefix == "pzt" else "e_v", order=1,
+                                                  note=getattr(c, "export_note", ""))}
     dt = c.desired.dt
     out = {
         f"{prefix}_lqg": _ss_block(c.ltr.controller, equation="(21)" if c.ltr.form == "filter" else "(25)",

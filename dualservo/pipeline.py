@@ -10,6 +10,7 @@ from pathlib import Path
 
 from dualservo.build import Built, build
 from dualservo.export import closed_loop_arrays, filters_document
+from dualservo.feedback import run_feedback
 from dualservo.firmware import c_header, mat_bytes
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import ProblemError, load_problem
@@ -39,6 +40,7 @@ RUNNERS: dict[str, Callable[..., KindResult]] = {
     "seed_reproduction": run_seed_reproduction,
     "validation": run_study,
     "redesign": run_redesign,
+    "feedback": run_feedback,
 }
 
 

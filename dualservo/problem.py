@@ -463,6 +463,76 @@ class RedesignSpec(_Strict):
     )
 
 
+class ControlWeightSpec(_Strict):
+    """A frequency-weighted control cost of the MIMO LQG's regulator, ``rho |W(z) u|^2``
+    (``design.feedback.ControlWeight``)."""
+
+    actuator: Literal["vcm", "pzt"] = Field(description="the input it weights")
+    shape: Literal["high_pass", "low_pass", "band_pass"] = Field(
+        description="first-order high- or low-pass (unit gain at Nyquist / DC), or second-order band-pass (unit "
+        "gain at its centre)"
+    )
+    freq_hz: PositiveFloat = Field(description="corner or centre frequency [Hz]")
+    rho: NonNegFloat = Field(description="weight [track^2/A^2 for the VCM, track^2/V^2 for the PZT] (0: off)")
+    damping: PositiveFloat = Field(0.05, description="damping ratio of a band-pass weight [-]")
+
+
+class FeedbackSpec(_Strict):
+    """The feedback controllers as decision variables (kind ``feedback``): one MIMO
+    discrete LQG of both actuators on the nominal full-order plant and the benchmark's
+    disturbance model (``design.feedback``), realised in the decoupled structure with the
+    problem's RDOBs on top; its weights optimised over the plant set for the least
+    predicted PES variance with the margins at every crossing of every loop, the stroke
+    and the stability of every case as constraints (``design.feedback_tuning``, COBYLA)."""
+
+    rho_vcm: PositiveFloat = Field(description="control weight on u_v^2 [track^2/A^2] (the start)")
+    rho_pzt: PositiveFloat = Field(description="control weight on u_m^2 [track^2/V^2] (the start)")
+    noise_inflation: PositiveFloat = Field(
+        1.0, description="sensor-noise sigma the Kalman filter assumes over the true one [-] (the start)"
+    )
+    vcm_input_noise_A: NonNegFloat = Field(0.0, description="fictitious white noise at the VCM input [A] (sigma)")
+    pzt_input_noise_V: NonNegFloat = Field(0.0, description="fictitious white noise at the PZT input [V] (sigma)")
+    shaping: list[ControlWeightSpec] = Field(default_factory=list, description="frequency-weighted control costs")
+    model_harmonics: Annotated[int, Field(ge=0, le=40)] = Field(
+        0, description="RRO harmonics the Kalman filter models: those the start design (RDOBs on) leaves the most "
+        "of on the nominal plant [-]"
+    )
+    harmonic_bandwidth_hz: PositiveFloat = Field(1.0, description="half-power bandwidth of each modelled harmonic [Hz]")
+    optimise: list[str] = Field(
+        default_factory=list, description="the weights optimised, in log10: rho_vcm, rho_pzt, noise_inflation, "
+        "vcm_input_noise_A, pzt_input_noise_V, shaping[i] (none: the start is the design)"
+    )
+    lower: list[float] = Field(default_factory=list, description="log10 lower bound of each optimised weight [-]")
+    upper: list[float] = Field(default_factory=list, description="log10 upper bound of each optimised weight [-]")
+    objective: Literal["nominal", "nominal_and_worst"] = Field(
+        "nominal_and_worst", description="predicted PES variance on the nominal plant, or the mean of the nominal's "
+        "and the worst case's"
+    )
+    max_evaluations: Annotated[int, Field(ge=1, le=500)] = Field(
+        40, description="points the optimiser may evaluate [-]"
+    )
+    step: PositiveFloat = Field(0.3, description="the optimiser's first step in log10 units [-]")
+    gain_margin_db: PositiveFloat = Field(4.0, description="|GM| asked at every phase crossing of every loop [dB]")
+    phase_margin_deg: PositiveFloat = Field(30.0, description="|PM| asked at every gain crossing of every loop [deg]")
+    firmware_order: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="order of the source = 'feedback_reduced' candidate: the LQG of each point reduced to it "
+        "(closed-loop weighted balanced truncation) and its weights optimised again at that order [-]"
+    )
+    reduced_max_evaluations: Annotated[int, Field(ge=1, le=500)] = Field(
+        15, description="points the optimiser may evaluate at firmware_order, from the full order's optimum [-]"
+    )
+    reduction_orders: list[Annotated[int, Field(ge=1)]] = Field(
+        default_factory=list, description="orders to which the full-order optimum is reduced and reported (NRPE "
+        "cost, stability, margins) [-]"
+    )
+    grid_points: Annotated[int, Field(ge=500, le=50000)] = Field(
+        8000, description="uniform points to Nyquist of the variance grid of the prediction [-]"
+    )
+    grid_points_per_harmonic: Annotated[int, Field(ge=1, le=100)] = Field(
+        20, description="grid points within 8 Hz of every harmonic [-]"
+    )
+
+
 class PublishedFigure(_Strict):
     """A published figure to set beside one of ours: its source, what it measured, and
     which of our candidates and metric it compares with."""
@@ -500,7 +570,11 @@ class CandidateSpec(_Strict):
     stages: Literal["single", "dual"] = Field("dual", description="VCM only, or VCM + PZT")
     vcm_rdob: bool = Field(False, description="RDOB on the VCM loop (Figs. 12-13)")
     pzt_rdob: bool = Field(False, description="RDOB on the PZT loop (Fig. 14)")
-    source: Literal["design", "convex", "refined"] = Field("design", description="where its filters come from")
+    source: Literal["design", "convex", "refined", "feedback", "feedback_reduced"] = Field(
+        "design", description="where its filters come from: the design sections, the convex or refined RDOB "
+        "redesign (kind redesign), the optimised MIMO LQG at full order or reduced to feedback.firmware_order "
+        "(kind feedback)"
+    )
 
 
 class Problem(_Strict):
@@ -508,7 +582,9 @@ class Problem(_Strict):
 
     schema_version: Literal[1] = Field(1, alias="schema", description="problem-file schema version")
     title: str = Field(description="one line")
-    kind: Literal["seed_reproduction", "validation", "redesign"] = Field(description="what the problem does")
+    kind: Literal["seed_reproduction", "validation", "redesign", "feedback"] = Field(
+        description="what the problem does"
+    )
     description: str = Field("", description="free text")
     drive: DriveSpec = Field(default_factory=DriveSpec)
     timing: TimingSpec = Field(default_factory=TimingSpec)
@@ -520,6 +596,7 @@ class Problem(_Strict):
     )
     validation: ValidationSpec | None = Field(None, description="time-domain validation (kind validation, redesign)")
     redesign: RedesignSpec | None = Field(None, description="the convex redesign (kind redesign)")
+    feedback: FeedbackSpec | None = Field(None, description="the MIMO LQG feedback design (kind feedback)")
     constraints: list[ConstraintSpec] = Field(default_factory=list, description="checked on every candidate")
     as_written: dict[str, bool | int | float | str | list] = Field(
         default_factory=dict,
@@ -560,12 +637,16 @@ class Problem(_Strict):
             raise ValueError(f"candidate names must be unique, got {names}")
         if sum(c.role == "baseline" for c in self.candidates) != 1:
             raise ValueError("exactly one candidate must have role = 'baseline'")
-        if self.kind in ("validation", "redesign") and self.validation is None:
+        if self.kind in ("validation", "redesign", "feedback") and self.validation is None:
             raise ValueError(f"a {self.kind} problem needs a [validation] section")
         if (self.kind == "redesign") != (self.redesign is not None):
             raise ValueError("a [redesign] section belongs to, and is needed by, kind = 'redesign'")
-        if any(c.source != "design" for c in self.candidates) and self.kind != "redesign":
+        if (self.kind == "feedback") != (self.feedback is not None):
+            raise ValueError("a [feedback] section belongs to, and is needed by, kind = 'feedback'")
+        if any(c.source in ("convex", "refined") for c in self.candidates) and self.kind != "redesign":
             raise ValueError("candidates with source 'convex' or 'refined' need kind = 'redesign'")
+        if any(c.source in ("feedback", "feedback_reduced") for c in self.candidates) and self.kind != "feedback":
+            raise ValueError("candidates with source 'feedback' or 'feedback_reduced' need kind = 'feedback'")
         if len(set(c.name for c in self.constraints)) != len(self.constraints):
             raise ValueError("each constraint name may appear once")
         for i, fig in enumerate(self.published):
@@ -658,6 +739,8 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
             K = getattr(r, f"{loop}_half_taps")
             if K >= N - 1:
                 errors.append((f"redesign.{loop}_half_taps", f"{K} forward steps do not fit in z^-(N-m), N = {N}"))
+    if p.feedback is not None:
+        errors += _feedback_checks(p, nyq)
     for name, spec in (("design.vcm_rdob", p.design.vcm_rdob), ("design.pzt_rdob", p.design.pzt_rdob)):
         if spec is not None and spec.band_hz is not None and spec.band_hz[1] >= nyq:
             errors.append((f"{name}.band_hz", f"the high edge {spec.band_hz[1]} Hz is not below Nyquist {nyq:.1f} Hz"))
@@ -669,6 +752,39 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
                 v = getattr(n, key)
                 if v is not None and v >= nyq:
                     errors.append((f"{name}.notches[{i}].{key}", f"{v} Hz is not below Nyquist {nyq:.1f} Hz"))
+    return errors
+
+
+def _feedback_checks(p: Problem, nyq: float) -> list[tuple[str, str]]:
+    """The [feedback] section against itself and the candidates."""
+    fb = p.feedback
+    assert fb is not None
+    errors: list[tuple[str, str]] = []
+    known = ["rho_vcm", "rho_pzt", "noise_inflation", "vcm_input_noise_A", "pzt_input_noise_V",
+             *(f"shaping[{i}]" for i in range(len(fb.shaping)))]
+    for i, name in enumerate(fb.optimise):
+        if name not in known:
+            errors.append((f"feedback.optimise[{i}]", f"{name!r} is not a weight; known: {', '.join(known)}"))
+    if len(set(fb.optimise)) != len(fb.optimise):
+        errors.append(("feedback.optimise", f"each weight may appear once, got {fb.optimise}"))
+    for key in ("lower", "upper"):
+        if len(getattr(fb, key)) != len(fb.optimise):
+            errors.append((f"feedback.{key}", f"{len(getattr(fb, key))} bounds for {len(fb.optimise)} optimised "
+                           "weights"))
+    if len(fb.lower) == len(fb.upper):
+        for i, (lo, hi) in enumerate(zip(fb.lower, fb.upper)):
+            if lo >= hi:
+                errors.append((f"feedback.lower[{i}]", f"{lo} is not below upper[{i}] = {hi}"))
+    for i, w in enumerate(fb.shaping):
+        if w.freq_hz >= nyq:
+            errors.append((f"feedback.shaping[{i}].freq_hz", f"{w.freq_hz} Hz is not below Nyquist {nyq:.1f} Hz"))
+    if any(c.source == "feedback_reduced" for c in p.candidates) and fb.firmware_order is None:
+        errors.append(("feedback.firmware_order", "a source = 'feedback_reduced' candidate needs the order to "
+                       "reduce to"))
+    for c in p.candidates:
+        if c.source in ("feedback", "feedback_reduced") and (c.stages != "dual" or p.plant.pzt is None):
+            errors.append((f"candidates.{c.name}", "the MIMO LQG is a dual-stage design: stages = 'dual' with a "
+                           "[plant.pzt]"))
     return errors
 
 
