@@ -1,7 +1,10 @@
 """Margins over a plant set: the one call (design.margin_set) against the per-case
-search (DualStageDesign.margins), by number of cases and grid points; printed as
-tables (one run, this machine, with its load average: timings on a shared machine
-are noisy).
+search (DualStageDesign.margins), by number of cases and grid points; and one point of
+the feedback design's optimisation (design.feedback_tuning.evaluate: the MIMO LQG, its
+margins, stability and predicted PES on the plant set) by number of cases and variance
+grid points, which sets its design time (COBYLA evaluates 25 + 10 points in
+problems/redesign_feedback.toml). Printed as tables (one run, this machine, with its
+load average: timings on a shared machine are noisy).
 
     .venv/bin/python benchmarks/bench_margins.py
 """
@@ -72,7 +75,41 @@ def main() -> None:
         d.margins(discretize(c.vcm, b.dt), discretize(c.pzt, b.dt))
     per = (time.perf_counter() - t) / k
     print(f"{per:.2f} s a case: {54 * per:.0f} s for the 54 cases (two loops, no PES loop)")
+    print()
+    feedback_point()
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
+
+
+def feedback_point() -> None:
+    """One optimisation point of problems/redesign_feedback.toml, by cases and grid."""
+    from dataclasses import replace
+
+    from dualservo.design.feedback import with_harmonics
+    from dualservo.design.feedback_tuning import TuningSpec, evaluate
+    from dualservo.design.grids import variance_grid
+    from dualservo.design.margin_set import MarginRequirement
+    from dualservo.feedback import prediction_data, start_weights
+    from dualservo.pipeline import check_problem
+    from dualservo.validation.spectral import nrro_weight
+    from dualservo.validation.study import disturbance_model
+
+    b = check_problem(ROOT / "problems" / "redesign_feedback.toml")
+    data = prediction_data(b)
+    k = np.array([34, 42, 64, 85]) - 1  # the harmonics the problem's Kalman filter models
+    data = replace(data, design_plant=with_harmonics(data.design_plant, data.harmonics_hz[k], data.rro_power[k], b.dt))
+    w = start_weights(b)
+    spec = TuningSpec((), (), (), MarginRequirement(4.0, 30.0), b.problem.validation.stroke_limit_track)
+    model = disturbance_model(b.problem.validation)
+    print("Feedback design: one optimisation point (48-state MIMO LQG, RDOBs on), by cases and variance grid")
+    print(f"{'cases':>5} {'grid points':>11} {'wall [s]':>8} {'cpu [s]':>7}")
+    for n, n_base in ((6, 8000), (18, 8000), (54, 4000), (54, 8000), (54, 20000)):
+        f = variance_grid(b.dt, b.problem.timing.sectors, n_base=n_base, per_harmonic=20)
+        f = f[f > 0]
+        out = nrro_weight(f, np.zeros(f.size), model, b.dt)
+        d = replace(data, cases=data.cases[:: max(1, 54 // n)][:n], f_hz=f, output_weight=out,
+                    force_weight=nrro_weight(f, np.ones(f.size), model, b.dt) - out, _cache={})
+        wall, cpu = best_of(lambda d=d: evaluate(w, d, spec), repeat=2)
+        print(f"{len(d.cases):>5} {f.size:>11} {wall:>8.3f} {cpu:>7.3f}")
 
 
 if __name__ == "__main__":
