@@ -43,6 +43,7 @@ import scipy.signal as sig
 from dualservo.design.errors import DesignError
 from dualservo.design.h2 import GeneralizedPlant
 from dualservo.design.lqg_ltr import _dare
+from dualservo.design.margin_set import siso_response
 
 __all__ = [
     "ControlWeight",
@@ -54,7 +55,6 @@ __all__ = [
     "ClosedLoopVariance",
     "closed_loop_variance",
     "balanced_truncation",
-    "lqg_balanced_truncation",
     "closed_loop_truncation",
     "Reduction",
 ]
@@ -364,8 +364,6 @@ class DecoupledController:
         """``f_hz -> C(e^{j 2 pi f T})``: ``K_m``, or ``K_v / (1 + P_m_hat K_m)``, from
         the evaluators of ``K``'s two rows and of ``P_m_hat``
         (:func:`design.margin_set.siso_response`)."""
-        from dualservo.design.margin_set import siso_response
-
         if "response" not in self._cache:
             kv, km = (siso_response(self.mimo[i, 0]) for i in (0, 1))
             if self.loop == "pzt":
@@ -495,43 +493,6 @@ def closed_loop_truncation(controller: control.StateSpace, vcm_plant: control.St
     Ti = S1 @ U[:, :order].T @ Lo.T
     red = control.ss(Ti @ Ak @ T, Ti @ Bk, Ck @ T, Dk, controller.dt)
     return Reduction(order, s, float(2 * np.sum(s[order:])), red)
-
-
-def lqg_balanced_truncation(lqg: MimoLqg, order: int) -> Reduction:
-    """LQG balanced truncation of ``lqg``'s controller (Jonckheere and Silverman, IEEE
-    TAC 28 (1983) 953; discrete time, Opdenacker and Jonckheere, IEEE TCS 32 (1985)).
-
-    The plant-estimate states are transformed so that the filter's error covariance
-    ``M`` and the regulator's cost ``P`` (its plant block) are equal and diagonal, their
-    common values ``mu_i = sqrt(eig(M P))`` ranking how much each state matters to the
-    closed loop as a whole (estimated well *and* costly to get wrong), and the states
-    with the smallest ``mu_i`` are truncated; the frequency-weight states are kept.
-    Unlike the open-loop balanced truncation of :func:`balanced_truncation` this needs
-    no stable controller, and it keeps the modes the closed loop relies on.
-
-    ``order`` counts the estimate states kept plus the weight states; ``hankel`` holds
-    the ``mu_i`` (largest first) and ``error_bound`` the sum of those truncated (a
-    ranking, not a norm bound).
-    """
-    n = lqg.M.shape[0]
-    nw = lqg.order - n
-    r = order - nw
-    if not 0 < r <= n:
-        raise DesignError(f"an LQG-balanced order must be {nw + 1}..{lqg.order} (the {nw} weight states kept), "
-                          f"got {order}")
-    Lm, Lp = _psd_factor(lqg.M), _psd_factor(lqg.P[:n, :n])
-    U, s, Vt = np.linalg.svd(Lp.T @ Lm)
-    keep = s > s[0] * 1e-14
-    s_, U_, V_ = s[keep], U[:, keep], Vt[keep].T
-    S1 = np.diag(s_[:r] ** -0.5)
-    T = Lm @ V_[:, :r] @ S1  # (n, r): x = T x~
-    Ti = S1 @ U_[:, :r].T @ Lp.T  # (r, n)
-    k = lqg.controller
-    A, B, C, D = (np.asarray(m, float) for m in (k.A, k.B, k.C, k.D))
-    To = sla.block_diag(T, np.eye(nw))
-    Tio = sla.block_diag(Ti, np.eye(nw))
-    red = control.ss(Tio @ A @ To, Tio @ B, C @ To, D, k.dt)
-    return Reduction(order, s, float(np.sum(s[r:])), red)
 
 
 def _psd_factor(X: np.ndarray) -> np.ndarray:

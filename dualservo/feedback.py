@@ -95,7 +95,6 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     try:
         start = start_weights(built)
         data = prediction_data(built)
-        nrro_plant = data.design_plant
         model = disturbance_model(p.validation)
         h2 = nrro_h2_limit(discretize(built.vcm_plant, built.dt), discretize(built.pzt_plant, built.dt), model)
         spec = TuningSpec(tuple(fb.optimise), tuple(fb.lower), tuple(fb.upper),
@@ -105,10 +104,9 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         if fb.model_harmonics:
             first = evaluate(start, data, spec)
             modelled = residual_harmonics(first.design, data, fb.model_harmonics)
-            data = PredictionData(with_harmonics(nrro_plant, data.harmonics_hz[modelled], data.rro_power[modelled],
-                                                 built.dt, bandwidth_hz=fb.harmonic_bandwidth_hz),
-                                  data.dt, data.cases, data.f_hz, data.output_weight, data.force_weight,
-                                  data.harmonics_hz, data.rro_power, data.pm_hat, data.vcm_dob, data.pzt_dob)
+            data = replace(data, design_plant=with_harmonics(
+                data.design_plant, data.harmonics_hz[modelled], data.rro_power[modelled], built.dt,
+                bandwidth_hz=fb.harmonic_bandwidth_hz), _cache={})
         result: TuningResult | None = None
         if fb.optimise:
             result = tune(start, data, spec)
