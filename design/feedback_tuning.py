@@ -93,7 +93,7 @@ class TuningSpec:
         Limit on the predicted PZT stroke 3σ of every case [track].
     objective : {"nominal", "nominal_and_worst"}
     max_evaluations : int
-        Points COBYLA may evaluate.
+        Points COBYLA may evaluate (at least the number of variables + 2, its least).
     step : float
         COBYLA's initial step in ``log10`` units (its ``rhobeg``).
     order : int or None
@@ -392,8 +392,9 @@ def tune(start: LqgWeights, data: PredictionData, spec: TuningSpec) -> TuningRes
     cons = [{"type": "ineq", "fun": constraint(n)} for n in scales]
     cons += [{"type": "ineq", "fun": (lambda x, i=i: x[i] - lo[i])} for i in range(lo.size)]
     cons += [{"type": "ineq", "fun": (lambda x, i=i: hi[i] - x[i])} for i in range(hi.size)]
+    # COBYLA needs n + 2 points for its first linear models
     res = minimize(objective, x0, method="COBYLA", constraints=cons,
-                   options={"maxiter": spec.max_evaluations, "rhobeg": spec.step, "tol": 1e-3})
+                   options={"maxiter": max(spec.max_evaluations, x0.size + 2), "rhobeg": spec.step, "tol": 1e-3})
     feasible = [p for p in seen.values() if p is not None and p.feasible]
     best = min(feasible, key=lambda p: p.objective) if feasible else first
     return TuningResult(first, best, len(seen), tuple(history), str(res.message), time.perf_counter() - t0, spec)
