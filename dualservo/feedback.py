@@ -77,6 +77,16 @@ def _error(path: str, exc: Exception) -> ProblemError:
     return ProblemError(path, [("feedback", str(exc))])
 
 
+def _infeasible(path: str, key: str, pt: Point, spec: TuningSpec, what: str) -> ProblemError:
+    """No point met the constraints: which constraints, on which cases (the best point's)."""
+    short = [f"{name} short by {-v:.3g}" for name, v in pt.constraints.items() if v < 0]
+    cases = [str(v) for v in pt.margins.violations(spec.requirement)[:4]]
+    unstable = [pt.margins.cases[i].label for i in np.nonzero(pt.spectral_radius >= 1)[0][:4]]
+    parts = short + (["e.g. " + "; ".join(cases)] if cases else []) + (
+        [f"unstable on {', '.join(unstable)}"] if unstable else [])
+    return ProblemError(path, [(key, f"{what}: no point met every constraint: " + "; ".join(parts))])
+
+
 def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
                  cache: RunCache | None = None) -> KindResult:
     """Kind ``feedback``: the MIMO LQG designed (and its weights optimised), reduced,
@@ -85,8 +95,9 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     Raises
     ------
     ProblemError
-        The start cannot be designed (a DARE without a solution), or a reduction that
-        is not possible (an order above the controller's).
+        The start cannot be designed (a DARE without a solution); no point met every
+        constraint (the constraints short and the cases named), at full order or at the
+        firmware order.
     """
     p = built.problem
     fb = p.feedback
@@ -113,6 +124,9 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
             best = result.best
         else:
             best = evaluate(start, data, spec)
+        if not best.feasible:
+            raise _infeasible(path, "feedback.optimise" if fb.optimise else "feedback", best, spec,
+                              f"{result.evaluations} points evaluated" if result is not None else "the start")
         timings["tuning"] = time.perf_counter() - t0
         t = time.perf_counter()
         reductions = [_reduction(best, data, spec, order) for order in fb.reduction_orders]
@@ -127,6 +141,9 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
                 reduced = reduced_result.best
             else:
                 reduced = evaluate(best.weights, data, rspec)
+            if not reduced.feasible:
+                raise _infeasible(path, "feedback.firmware_order", reduced, rspec,
+                                  f"at order {fb.firmware_order}")
         timings["reduction"] = time.perf_counter() - t
     except DesignError as exc:
         raise _error(path, exc) from None

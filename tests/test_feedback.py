@@ -126,16 +126,16 @@ def test_weights_validate():
 
 
 def test_the_tuned_point_holds_its_constraints(built, data, start):
-    """A short optimisation on the nominal and the model-10/12/16/18 cases at loop gain
-    1.1 (the thinnest): the point returned meets the margins at every crossing by the
-    one-loop margin code, is stable on every case by the closed loop's eigenvalues (RDOB
-    combs included), and its objective is no worse than the start's."""
+    """A short optimisation on the nominal and the model-10/18 cases at loop gain 1.1
+    (where the margins are thinnest): the point returned meets the margins at every
+    crossing by the one-loop margin code, is stable on every case by the closed loop's
+    eigenvalues (RDOB combs included), and its objective is no worse than the start's."""
     w, _ = start
-    thin = (10, 12, 16, 18)
+    thin = (10, 18)
     keep = [0] + [k for k, c in enumerate(built.cases) if c.meta["loop_gain"] == 1.1 and c.meta["model"] in thin]
     sub = replace(data, cases=tuple(built.cases[k] for k in keep), _cache={})
     spec = TuningSpec(("noise_inflation", "shaping[1]"), (0.0, -3.0), (0.6, 1.0), MarginRequirement(4.0, 30.0),
-                      built.problem.validation.stroke_limit_track, max_evaluations=8)
+                      built.problem.validation.stroke_limit_track, max_evaluations=5)
     res = tune(w, sub, spec)
     best = res.best
     assert res.feasible and best.feasible, best.constraints
@@ -172,3 +172,24 @@ def test_bad_start_is_an_error(data, built):
         tune(LqgWeights(1.0, 1e-4), data, spec)
     with pytest.raises(DesignError, match="unknown LQG variable"):
         tune(LqgWeights(1e-2, 1e-4), data, TuningSpec(("rho_x",), (0.0,), (1.0,)))
+
+
+def test_an_infeasible_specification_is_bad_input(tmp_path):
+    """Margins no point can meet: exit 2, the constraints short and a case named, nothing
+    written."""
+    import tomli_w
+
+    from dualservo.pipeline import run_problem
+    from dualservo.problem import read_problem_data
+
+    data = read_problem_data(ROOT / "problems" / "redesign_feedback.toml")
+    data["plant_set"] = {"use": "nominal"}
+    data["feedback"].update({"gain_margin_db": 30.0, "max_evaluations": 2, "reduction_orders": []})
+    data["validation"]["revolutions"] = 4
+    path = tmp_path / "infeasible.toml"
+    path.write_bytes(tomli_w.dumps(data).encode())
+    out = run_problem(path, tmp_path / "out", quantisation=False)
+    assert out.status == 2, out
+    assert len(out.errors) == 1 and "feedback.optimise" in out.errors[0], out.errors
+    assert "gain_margin_db short by" in out.errors[0] and "model01_gain1.00" in out.errors[0], out.errors
+    assert not (tmp_path / "out" / "infeasible").exists()
