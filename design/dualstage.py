@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, TypeAlias
 
 import control
 import numpy as np
@@ -21,6 +21,9 @@ from dualservo.design.lqg_ltr import LtrDesign
 from dualservo.design.lti import close_plant, freqresp, gain, series
 from dualservo.design.margins import Margins, margin_grid, margins
 from dualservo.design.rdob import DisturbanceObserver
+
+if TYPE_CHECKING:
+    from dualservo.design.feedback import DecoupledController
 
 __all__ = ["LoopController", "FeedbackController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
 
@@ -49,8 +52,9 @@ class LoopController:
         return series(*blocks, gain(self.loop_gain, dt))
 
 
-FeedbackController = LoopController | GivenController
-"""A loop's feedback controller: the LQG/LTR recipe's, or one the user gave."""
+FeedbackController: TypeAlias = "LoopController | GivenController | DecoupledController"
+"""A loop's feedback controller: the LQG/LTR recipe's, one the user gave, or one loop of
+the MIMO LQG (:mod:`design.feedback`, which builds on this module, hence the name only)."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +67,8 @@ class DualStageDesign:
         PES sample time [s].
     vcm, pzt : FeedbackController
         Baseline controllers ``C_v``, ``C_m`` (``pzt`` None for single stage): the
-        LQG/LTR recipe's (:class:`LoopController`) or given (:class:`GivenController`).
+        LQG/LTR recipe's (:class:`LoopController`), given (:class:`GivenController`) or
+        a loop of the MIMO LQG (:class:`design.feedback.DecoupledController`).
     pm_hat : control.StateSpace or None
         The PZT output estimate used to decouple the loops (the nominal PZT model; zero
         for the parallel structure, both controllers on ``e``).

@@ -7,7 +7,7 @@ import control
 import numpy as np
 
 from dualservo.build import Built
-from dualservo.design.dualstage import FeedbackController
+from dualservo.design.dualstage import FeedbackController, LoopController
 from dualservo.design.filters import notch
 from dualservo.design.given import GivenController
 from dualservo.design.lti import series
@@ -66,6 +66,9 @@ def _given_blocks(prefix: str, c: GivenController) -> dict:
 def _loop_blocks(prefix: str, c: FeedbackController) -> dict:
     if isinstance(c, GivenController):
         return _given_blocks(prefix, c)
+    if not isinstance(c, LoopController):  # a controller given by its realisation (design.feedback)
+        return {f"{prefix}_controller": _ss_block(c.ss(), input="e" if prefix == "pzt" else "e_v", order=1,
+                                                  note=c.export_note)}
     dt = c.desired.dt
     out = {
         f"{prefix}_lqg": _ss_block(c.ltr.controller, equation="(21)" if c.ltr.form == "filter" else "(25)",

@@ -102,11 +102,16 @@ def _crossover_gain(doc: dict, f_hz: float = 300.0) -> float:
     return float(1.0 / abs(lv(f)[0]))
 
 
+def written_drive_doc(directory: Path) -> dict:
+    """:func:`drive_doc` with its RRO sequence written to ``directory``."""
+    sequence = directory / "rro_nm.txt"
+    sequence.write_text("\n".join(repr(float(v)) for v in rro_sequence_nm()) + "\n")
+    return drive_doc(sequence)
+
+
 @pytest.fixture(scope="module")
 def doc(tmp_path_factory) -> dict:
-    sequence = tmp_path_factory.mktemp("drive12") / "rro_nm.txt"
-    sequence.write_text("\n".join(repr(float(v)) for v in rro_sequence_nm()) + "\n")
-    d = drive_doc(sequence)
+    d = written_drive_doc(tmp_path_factory.mktemp("drive12"))
     d["design"]["vcm"]["gain"] = _crossover_gain(d)
     return d
 
