@@ -39,7 +39,7 @@ import numpy as np
 from dualservo.design.errors import InfeasibleError, SolverError
 
 __all__ = ["QLimits", "RdobDesignProblem", "RobustPlants", "StrokeTransfer", "ConvexResult", "solve_rdob_q",
-           "cosine_basis", "fir_from_coefficients", "evaluate", "evaluate_h"]
+           "cosine_basis", "cosine_fit", "fir_from_coefficients", "evaluate", "evaluate_h"]
 
 
 @dataclass(frozen=True)
@@ -130,6 +130,13 @@ def cosine_basis(f_hz: np.ndarray, dt: float, n_taps: int) -> np.ndarray:
     B = 2 * np.cos(np.outer(w, k))
     B[:, 0] = 1.0
     return B
+
+
+def cosine_fit(f_hz: np.ndarray, h: np.ndarray, dt: float, n_taps: int) -> np.ndarray:
+    """Least-squares cosine coefficients ``c`` (``(n_taps + 1,)``) of the zero-phase FIR
+    whose response ``h(w) = c_0 + 2 sum_k c_k cos(k w)`` is nearest the real ``h`` on
+    ``f_hz`` [Hz] (sample time ``dt`` [s])."""
+    return np.linalg.lstsq(cosine_basis(f_hz, dt, n_taps), np.asarray(h, float), rcond=None)[0]
 
 
 def fir_from_coefficients(c: np.ndarray) -> np.ndarray:

@@ -134,3 +134,71 @@ def test_lane_padding_leaves_each_case_alone(built):
         np.testing.assert_allclose(together.stats[:, i], alone.stats[:, 0], rtol=1e-12, atol=0,
                                    err_msg=f"case {case.label}")
         np.testing.assert_allclose(together.sector_sq[:, i], alone.sector_sq[:, 0], rtol=1e-12, atol=0)
+
+
+def _fma_host() -> bool:
+    import llvmlite.binding as llvm
+
+    return bool(llvm.get_host_cpu_features().get("fma", False))
+
+
+@pytest.mark.skipif(not _fma_host(), reason="the reference bits are an FMA processor's (numba compiles for the host)")
+def test_engine_equals_the_008f18d_engine_bit_for_bit():
+    """The seed loop (h = q: one shared filter) and the same loop with a 401-tap PZT
+    numerator of its own, six cases, the PZT saturating on each: every statistic, every
+    sector sum of squares and the nominal PES sample by sample equal, to the last bit,
+    what the engine of commit 008f18d returned (tests/make_engine_reference.py), whose
+    FIR numerators ran tap by tap every sample."""
+    from tests.make_engine_reference import engine_results
+
+    want = np.load(ROOT / "tests" / "reference" / "engine_008f18d.npz")
+    got = engine_results()
+    assert sorted(got) == sorted(want.files)
+    assert np.all(want["h401_stats"][8] > 0), "the reference was meant to saturate the PZT"
+    for key in want.files:
+        x, y = got[key], want[key]
+        differ = ~((x == y) | (np.isnan(x) & np.isnan(y)))
+        assert not differ.any(), (f"{key}: {int(differ.sum())} entries differ from the 008f18d engine's, by up to "
+                                  f"{np.nanmax(np.abs(x - y)):.3e} (first at {np.argwhere(differ)[0].tolist()})")
+
+
+@pytest.mark.parametrize("block", [1, 2, 4])
+def test_fir_blocks_equal_the_direct_form(block):
+    """Computing the RDOB numerators a block ahead changes no bit: blocks of 1 (one output
+    a sample, the direct form), 2 and 4 against the default (8 on the PZT loop, 32 on the
+    VCM loop), PZT saturating."""
+    from tests.make_engine_reference import engine_results
+
+    direct, blocked = engine_results(fir_block=block), engine_results()
+    for key in direct:
+        worst = np.nanmax(np.abs(direct[key] - blocked[key]))
+        assert np.array_equal(direct[key], blocked[key], equal_nan=True), (
+            f"{key}: blocks of {block} differ from the default by up to {worst:.3e}")
+
+
+def test_fir_block_size():
+    """The largest power of two whose block reads only known inputs: at most D_q and D_h + 1."""
+    from dualservo.validation.engine import fir_block_size
+
+    assert fir_block_size(196, 195) == 32  # the seed's VCM loop
+    assert fir_block_size(8, 7) == 8  # its PZT loop (q0 bp borrows 212 of the 220 samples)
+    assert fir_block_size(8, 19) == 8
+    assert fir_block_size(200, 0) == 1  # h borrowing all of z^-(N-m): the direct form
+    assert fir_block_size(100, 100, 12) == 8
+    with pytest.raises(ValueError, match="block"):
+        fir_block_size(8, 7, 0)
+
+
+def test_flops_of_a_longer_numerator():
+    """Level 1: a PZT numerator of its own with 401 taps adds exactly its multiply-adds to
+    the count, 2 x 401 FLOP, over the seed's shared filter (whose 3 FLOP forming the
+    shared input become the 3 of d_hat = aN s_q + (1 - aN) s_h)."""
+    from dualservo.validation.engine import flops_per_sample
+    from tests.make_engine_reference import engine_inputs
+
+    designs, cases, _ = engine_inputs()
+    dt = designs["seed"].dt
+    seed, long = flops_per_sample(designs["seed"], cases, dt), flops_per_sample(designs["h401"], cases, dt)
+    assert long.total - seed.total == 2 * 401
+    assert long.parts["PZT RDOB"] - seed.parts["PZT RDOB"] == 2 * 401
+    assert seed.total == sum(seed.parts.values())

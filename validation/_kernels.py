@@ -3,6 +3,19 @@
 One candidate, many plant cases: every per-case array has the case index last so the
 innermost loops run over cases and vectorise. The RDOB's ``z^-N`` delays are ring
 buffers, never shift-register states.
+
+The RDOB filters' numerators act on signals delayed by ``D_q >= 1`` and ``D_h >= 0``
+samples (``z^-(N - m)`` less the zero-phase advance), so their FIR parts are computed
+a block of up to ``D_q`` (and ``D_h + 1``) outputs ahead (:func:`_fir_ahead`): the same
+multiply-adds in the same order as one output a sample, bit for bit, with each row
+loaded serving four outputs. Only the short recursive parts (the denominators) run
+sample by sample. The rings a block reads are mirrored (each sample written twice,
+``R`` rows apart) so that the rows of any ``R`` consecutive samples are contiguous;
+ring lengths are powers of two, a row found with a mask instead of a division.
+
+Every operation of a case is the one the simulator did before the blocks (commit
+008f18d), in the same order; ``tests/test_engine.py`` checks the results bit for bit
+against that engine's.
 """
 
 from __future__ import annotations
@@ -79,48 +92,99 @@ def _plant_update(ptr, cols, A, B, x, u, tmp, nc):
 
 
 @njit(cache=True, fastmath={"contract"})
-def _iir(k, x_hist, y_hist, num, den, delay, nc, out):
-    """out[c] = (num/den)(x delayed by ``delay``) at step k; x_hist holds x, y_hist the output.
+def _fir_ahead(x, top, num, out, nb, nc):
+    """out[b, c] = sum_j num[j] x[top + b - j, c] for the ``nb`` outputs of a block.
 
-    Ring buffers: x_hist (len >= delay + len(num)), y_hist (len >= len(den)).
+    Each output is one chain of multiply-adds in tap order ``j = 0, 1, ...`` starting
+    from 0, the operations of computing it alone (bit for bit). Four outputs a pass
+    share the rows they read (11 rows loaded for 32 multiply-adds, against 9 for 8
+    one output at a time), which keeps the loop on the multiply-add units rather than
+    the loads; each group of four runs through all the taps before the next (taps
+    outermost over the groups ran at half the speed).
     """
-    Lx = x_hist.shape[0]
-    Ly = y_hist.shape[0]
-    for c in range(nc):
-        out[c] = 0.0
-    # one modulo per call, then a wrap by comparison: a division per tap costs about
-    # as much as the tap's multiply-adds over all cases
-    jj = (k - delay) % Lx
     nt = num.shape[0]
-    j = 0
-    # Four taps a pass: the same chain of multiply-adds in the same order as one tap a
-    # pass, with a quarter of the loads and stores of out (the long zero-phase FIRs).
-    while j + 4 <= nt:
-        j1 = jj - 1 if jj >= 1 else jj - 1 + Lx
-        j2 = j1 - 1 if j1 >= 1 else j1 - 1 + Lx
-        j3 = j2 - 1 if j2 >= 1 else j2 - 1 + Lx
-        g0, g1, g2, g3 = num[j], num[j + 1], num[j + 2], num[j + 3]
+    for b in range(nb):
         for c in range(nc):
-            out[c] = out[c] + g0 * x_hist[jj, c] + g1 * x_hist[j1, c] + g2 * x_hist[j2, c] + g3 * x_hist[j3, c]
-        jj = j3 - 1 if j3 >= 1 else j3 - 1 + Lx
-        j += 4
-    while j < nt:
+            out[b, c] = 0.0
+    nb4 = nb - nb % 4
+    for b in range(0, nb4, 4):
+        j = 0
+        while j + 8 <= nt:
+            g0, g1, g2, g3 = num[j], num[j + 1], num[j + 2], num[j + 3]
+            g4, g5, g6, g7 = num[j + 4], num[j + 5], num[j + 6], num[j + 7]
+            r = top + b - j  # tap j of output b; output b + i reads rows r + i - 0..7
+            for c in range(nc):
+                x0, x1, x2, x3 = x[r + 3, c], x[r + 2, c], x[r + 1, c], x[r, c]
+                x4, x5, x6, x7 = x[r - 1, c], x[r - 2, c], x[r - 3, c], x[r - 4, c]
+                x8, x9, x10 = x[r - 5, c], x[r - 6, c], x[r - 7, c]
+                out[b, c] = (out[b, c] + g0 * x3 + g1 * x4 + g2 * x5 + g3 * x6 + g4 * x7 + g5 * x8 + g6 * x9
+                             + g7 * x10)
+                out[b + 1, c] = (out[b + 1, c] + g0 * x2 + g1 * x3 + g2 * x4 + g3 * x5 + g4 * x6 + g5 * x7
+                                 + g6 * x8 + g7 * x9)
+                out[b + 2, c] = (out[b + 2, c] + g0 * x1 + g1 * x2 + g2 * x3 + g3 * x4 + g4 * x5 + g5 * x6
+                                 + g6 * x7 + g7 * x8)
+                out[b + 3, c] = (out[b + 3, c] + g0 * x0 + g1 * x1 + g2 * x2 + g3 * x3 + g4 * x4 + g5 * x5
+                                 + g6 * x6 + g7 * x7)
+            j += 8
+        _fir_taps(x, top, num, out, b, b + 4, j, nc)
+    for b in range(nb4, nb):
+        j = 0
+        while j + 8 <= nt:
+            g0, g1, g2, g3 = num[j], num[j + 1], num[j + 2], num[j + 3]
+            g4, g5, g6, g7 = num[j + 4], num[j + 5], num[j + 6], num[j + 7]
+            r = top + b - j
+            for c in range(nc):
+                out[b, c] = (out[b, c] + g0 * x[r, c] + g1 * x[r - 1, c] + g2 * x[r - 2, c] + g3 * x[r - 3, c]
+                             + g4 * x[r - 4, c] + g5 * x[r - 5, c] + g6 * x[r - 6, c] + g7 * x[r - 7, c])
+            j += 8
+        _fir_taps(x, top, num, out, b, b + 1, j, nc)
+
+
+@njit(cache=True, fastmath={"contract"})
+def _fir_taps(x, top, num, out, b0, b1, j0, nc):
+    """The taps from ``j0`` on of outputs ``b0 <= b < b1``, one a pass (those left over
+    from the passes of eight)."""
+    for j in range(j0, num.shape[0]):
         g = num[j]
-        for c in range(nc):
-            out[c] += g * x_hist[jj, c]
-        jj = jj - 1 if jj >= 1 else jj - 1 + Lx
-        j += 1
-    ii = (k - 1) % Ly
+        for b in range(b0, b1):
+            r = top + b - j
+            for c in range(nc):
+                out[b, c] += g * x[r, c]
+
+
+@njit(cache=True, fastmath={"contract"}, inline="always")
+def _put(ring, t, v, nc):
+    """Write ``v`` as time ``t`` of a mirrored ring (rows ``t mod R`` and ``t mod R + R``)."""
+    half = ring.shape[0] >> 1
+    i = t & (half - 1)
+    for c in range(nc):
+        ring[i, c] = v[c]
+        ring[i + half, c] = v[c]
+
+
+@njit(cache=True, inline="always")
+def _window_top(ring, t_last, nb):
+    """Row of the first of ``nb`` consecutive times ending at ``t_last`` in a mirrored
+    ring: the rows of times ``t_last - s`` are ``row(t_last) - s`` for ``0 <= s < R``."""
+    half = ring.shape[0] >> 1
+    return (t_last & (half - 1)) + half - (nb - 1)
+
+
+@njit(cache=True, fastmath={"contract"}, inline="always")
+def _recursion(k, fir, b, num_out, den, y_hist, nc):
+    """num_out[c] = fir[b, c] - sum_{i >= 1} den[i] y[k - i, c]; y[k] = num_out
+    (y_hist a ring of power-of-two length >= len(den))."""
+    mask = y_hist.shape[0] - 1
+    for c in range(nc):
+        num_out[c] = fir[b, c]
     for i in range(1, den.shape[0]):
         g = den[i]
+        ii = (k - i) & mask
         for c in range(nc):
-            out[c] -= g * y_hist[ii, c]
-        ii -= 1
-        if ii < 0:
-            ii += Ly
-    ik = k % Ly
+            num_out[c] -= g * y_hist[ii, c]
+    ik = k & mask
     for c in range(nc):
-        y_hist[ik, c] = out[c]
+        y_hist[ik, c] = num_out[c]
 
 
 @njit(cache=True)
@@ -138,41 +202,88 @@ def _same_filter(nq, dq, Dq, nh, dh, Dh, m):
     return True
 
 
-@njit(cache=True, fastmath={"contract"})
-def _rdob_step(k, yhat, u_hist, Ai, Bi, Ci, Di, xi, tmpi, aN, m, nq, dq, Dq, nh, dh, Dh,
-               hw, hd, yq, yh, sq, sh, dhat, a_tmp, nc, same, hv):
-    """Disturbance estimate d_hat[k] of one RDOB for all cases.
+# One RDOB's sample, in three parts (the compiled loop calls them in turn):
+#     w = P_n^-1 y_hat - z^-m u;  d_hat = aN (nq/dq) z^-Dq d_hat + (1 - aN) (nh/dh) z^-Dh w.
+# The per-sample parts are inlined into the loop and call nothing, so that numba drops
+# the reference counts of the arrays they take (a call left in them, or an array taken
+# out of a tuple, costs two atomic counts per array every sample: a fifth of the time);
+# the block part runs once every ``block`` samples.
 
-    w = P_n^-1 y_hat - z^-m u;  d_hat = aN (nq/dq) z^-Dq d_hat + (1 - aN) (nh/dh) z^-Dh w.
-    hw, hd: ring buffers of w and d_hat (the z^-N delays); yq, yh: output histories of
-    the two filters; u_hist: the applied input (len m + 1).
-    """
-    _ss_out(Ci, Di, xi, yhat, a_tmp, nc)
+
+@njit(cache=True, fastmath={"contract"}, inline="always")
+def _rdob_w(k, yhat, Ai, Bi, Ci, Di, xi, tmpi, m, hw, u_hist, w, nc):
+    """w[k] = P_n^-1 y_hat - u[k - m] into the mirrored ring ``hw`` (and ``w``); ``xi``
+    the inverse's state, ``tmpi`` its scratch; u_hist the applied input."""
+    _ss_out(Ci, Di, xi, yhat, w, nc)
     _ss_update(Ai, Bi, xi, yhat, tmpi, nc)
-    Lw = hw.shape[0]
-    Lu = u_hist.shape[0]
-    iw = k % Lw
-    iu_m = (k - m) % Lu
+    iu_m = (k - m) & (u_hist.shape[0] - 1)
     for c in range(nc):
-        hw[iw, c] = a_tmp[c] - u_hist[iu_m, c]
-    idk = k % hd.shape[0]
+        w[c] = w[c] - u_hist[iu_m, c]
+    _put(hw, k, w, nc)
+
+
+@njit(cache=True, fastmath={"contract"})
+def _rdob_block(k, aN, Dq, Dh, block, same, nq, nh, hw, hd, hv, fq, fh, nc):
+    """The FIR parts fq, fh of the ``block`` outputs from ``k`` on (``k`` a multiple of
+    ``block``, a power of two ``<= Dq`` and ``<= Dh + 1``: their inputs are known now).
+    hw, hd: mirrored rings of w and d_hat (the z^-N delays), hv that of the shared
+    filter's input ``v = aN d_hat(t - Dq) + (1 - aN) w(t - Dh)``, filled here."""
+    last = k + block - 1
     if same:
-        # One pass of the shared filter over v = aN d_hat(k - Dq) + (1 - aN) w(k - Dh).
-        iv = k % hv.shape[0]
-        jd = (k - Dq) % hd.shape[0]
-        jw = (k - Dh) % Lw
-        for c in range(nc):
-            hv[iv, c] = aN * hd[jd, c] + (1.0 - aN) * hw[jw, c]
-        _iir(k, hv, yq, nq, dq, 0, nc, sq)
+        mask_d, mask_w = (hd.shape[0] >> 1) - 1, (hw.shape[0] >> 1) - 1
+        half_v = hv.shape[0] >> 1
+        for t in range(k, last + 1):
+            jd, jw, iv = (t - Dq) & mask_d, (t - Dh) & mask_w, t & (half_v - 1)
+            for c in range(nc):
+                v = aN * hd[jd, c] + (1.0 - aN) * hw[jw, c]
+                hv[iv, c] = v
+                hv[iv + half_v, c] = v
+        _fir_ahead(hv, _window_top(hv, last, block), nq, fq, block, nc)
+    else:
+        _fir_ahead(hd, _window_top(hd, last - Dq, block), nq, fq, block, nc)
+        _fir_ahead(hw, _window_top(hw, last - Dh, block), nh, fh, block, nc)
+
+
+@njit(cache=True, fastmath={"contract"}, inline="always")
+def _rdob_dhat(k, aN, block, same, dq, dh, yq, yh, fq, fh, hd, sq, sh, dhat, nc):
+    """d_hat[k] from the block's FIR parts and the filters' recursions (output histories
+    yq, yh), into ``dhat`` and the ring ``hd``; sq, sh scratch."""
+    b = k & (block - 1)
+    _recursion(k, fq, b, sq, dq, yq, nc)
+    if same:
         for c in range(nc):
             dhat[c] = sq[c]
-            hd[idk, c] = dhat[c]
-        return
-    _iir(k, hd, yq, nq, dq, Dq, nc, sq)
-    _iir(k, hw, yh, nh, dh, Dh, nc, sh)
-    for c in range(nc):
-        dhat[c] = aN * sq[c] + (1.0 - aN) * sh[c]
-        hd[idk, c] = dhat[c]
+    else:
+        _recursion(k, fh, b, sh, dh, yh, nc)
+        for c in range(nc):
+            dhat[c] = aN * sq[c] + (1.0 - aN) * sh[c]
+    _put(hd, k, dhat, nc)
+
+
+@njit(cache=True)
+def _ring_rows(span):
+    """The power-of-two length of a ring holding ``span`` consecutive samples (>= 1)."""
+    r = 1
+    while r < span:
+        r *= 2
+    return r
+
+
+@njit(cache=True)
+def _rdob_buffers(nq, dq, Dq, nh, dh, Dh, m, block, nc):
+    """One RDOB's rings and histories, zero (the loop starts at rest): the mirrored
+    rings of w, d_hat and the shared filter's input, long enough for a block's reads
+    (``D + taps + block`` samples); the filters' output histories; the block outputs;
+    the input history (``m + 1`` samples)."""
+    hw = np.zeros((2 * _ring_rows(Dh + nh.shape[0] + block), nc))
+    hd = np.zeros((2 * _ring_rows(Dq + nq.shape[0] + block), nc))
+    hv = np.zeros((2 * _ring_rows(nq.shape[0] + block), nc))
+    yq = np.zeros((_ring_rows(dq.shape[0]), nc))
+    yh = np.zeros((_ring_rows(dh.shape[0]), nc))
+    fq = np.zeros((block, nc))
+    fh = np.zeros((block, nc))
+    uh = np.zeros((_ring_rows(m + 1), nc))
+    return hw, hd, hv, yq, yh, fq, fh, uh
 
 
 @njit(cache=True, fastmath={"contract"}, nogil=True)
@@ -181,7 +292,9 @@ def _run_chunk(
     pv_ptr, pv_cols, Av, Bv, Cv, pm_ptr, pm_cols, Am, Bm, Cm, has_pzt,
     Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
     v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+    v_block,
     m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
+    m_block,
     u_lim, k0, n_sec, saturate,
     sec_sum, sec_sq, stats, rec_on, rec_pes, rec_ym, rec_uv, rec_um,
 ):
@@ -203,23 +316,14 @@ def _run_chunk(
     tiv = np.zeros_like(xiv)
     xim = np.zeros((Aim.shape[0], nc))
     tim = np.zeros_like(xim)
-    # Each RDOB's ring buffers, filter histories and input history (see _rdob_step).
-    hwv = np.zeros((v_Dh + v_nh.shape[0], nc))
-    hdv = np.zeros((v_Dq + v_nq.shape[0], nc))
-    yqv = np.zeros((v_dq.shape[0], nc))
-    yhv = np.zeros((v_dh.shape[0], nc))
-    hwm = np.zeros((m_Dh + m_nh.shape[0], nc))
-    hdm = np.zeros((m_Dq + m_nq.shape[0], nc))
-    yqm = np.zeros((m_dq.shape[0], nc))
-    yhm = np.zeros((m_dh.shape[0], nc))
-    sq = np.zeros(nc)
-    sh = np.zeros(nc)
+    # Each RDOB's rings, filter histories, block outputs and input history (_rdob_buffers).
     v_same = _same_filter(v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh, v_m)
     m_same = _same_filter(m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh, m_m)
-    hvv = np.zeros((v_nq.shape[0], nc))
-    hvm = np.zeros((m_nq.shape[0], nc))
-    uvh = np.zeros((v_m + 1, nc))
-    umh = np.zeros((m_m + 1, nc))
+    hwv, hdv, hvv, yqv, yhv, fqv, fhv, uvh = _rdob_buffers(v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh, v_m, v_block, nc)
+    hwm, hdm, hvm, yqm, yhm, fqm, fhm, umh = _rdob_buffers(m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh, m_m, m_block, nc)
+    sq = np.zeros(nc)  # scratch of the RDOB parts: the two filters' outputs, and w
+    sh = np.zeros(nc)
+    w = np.zeros(nc)
     # Signals of the current sample, one per case.
     yv = np.zeros(nc)
     ym = np.zeros(nc)
@@ -232,7 +336,6 @@ def _run_chunk(
     ymh = np.zeros(nc)
     dv = np.zeros(nc)
     dm = np.zeros(nc)
-    atmp = np.zeros(nc)
     for k in range(n):
         _plant_out(Cv, xv, yv, nc)
         if has_pzt:
@@ -248,8 +351,10 @@ def _run_chunk(
             if m_on:
                 for c in range(nc):
                     neg[c] = -e[c]
-                _rdob_step(k, neg, umh, Aim, Bim, Cim, Dim, xim, tim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh,
-                           m_Dh, hwm, hdm, yqm, yhm, sq, sh, dm, atmp, nc, m_same, hvm)
+                _rdob_w(k, neg, Aim, Bim, Cim, Dim, xim, tim, m_m, hwm, umh, w, nc)
+                if k & (m_block - 1) == 0:
+                    _rdob_block(k, m_aN, m_Dq, m_Dh, m_block, m_same, m_nq, m_nh, hwm, hdm, hvm, fqm, fhm, nc)
+                _rdob_dhat(k, m_aN, m_block, m_same, m_dq, m_dh, yqm, yhm, fqm, fhm, hdm, sq, sh, dm, nc)
                 for c in range(nc):
                     um[c] -= dm[c]
             for c in range(nc):
@@ -257,7 +362,7 @@ def _run_chunk(
                     stats[8, c] += 1.0
                     if saturate:
                         um[c] = u_lim if um[c] > 0 else -u_lim
-            iu = k % umh.shape[0]
+            iu = k & (umh.shape[0] - 1)
             for c in range(nc):
                 umh[iu, c] = um[c]
             _ss_out(Cph, Dph, xph, um, ymh, nc)
@@ -272,11 +377,13 @@ def _run_chunk(
         if v_on:
             for c in range(nc):
                 neg[c] = -ev[c]
-            _rdob_step(k, neg, uvh, Aiv, Biv, Civ, Div, xiv, tiv, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
-                       hwv, hdv, yqv, yhv, sq, sh, dv, atmp, nc, v_same, hvv)
+            _rdob_w(k, neg, Aiv, Biv, Civ, Div, xiv, tiv, v_m, hwv, uvh, w, nc)
+            if k & (v_block - 1) == 0:
+                _rdob_block(k, v_aN, v_Dq, v_Dh, v_block, v_same, v_nq, v_nh, hwv, hdv, hvv, fqv, fhv, nc)
+            _rdob_dhat(k, v_aN, v_block, v_same, v_dq, v_dh, yqv, yhv, fqv, fhv, hdv, sq, sh, dv, nc)
             for c in range(nc):
                 uv[c] -= dv[c]
-        iu = k % uvh.shape[0]
+        iu = k & (uvh.shape[0] - 1)
         for c in range(nc):
             uvh[iu, c] = uv[c]
             uv_tot[c] = uv[c] + d_force[k]
@@ -315,7 +422,9 @@ def simulate_chunks(
     pv_ptr, pv_cols, Av, Bv, Cv, pm_ptr, pm_cols, Am, Bm, Cm, has_pzt,
     Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
     v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+    v_block,
     m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
+    m_block,
     u_lim, k0, n_sec, saturate, sec_sum, sec_sq, stats, n_rec, rec_pes, rec_ym, rec_uv, rec_um,
 ):
     """Run the cases split into ``n_chunks`` contiguous chunks, one thread each.
@@ -343,7 +452,9 @@ def simulate_chunks(
             has_pzt,
             Acv, Bcv, Ccv, Dcv, Acm, Bcm, Ccm, Dcm, Aph, Bph, Cph, Dph,
             v_on, Aiv, Biv, Civ, Div, v_aN, v_m, v_nq, v_dq, v_Dq, v_nh, v_dh, v_Dh,
+    v_block,
             m_on, Aim, Bim, Cim, Dim, m_aN, m_m, m_nq, m_dq, m_Dq, m_nh, m_dh, m_Dh,
+    m_block,
             u_lim, k0, n_sec, saturate,
             own_sum, own_sq, own_stats, ch == 0 and n_rec > 0,
             rec_pes, rec_ym, rec_uv, rec_um,
