@@ -203,14 +203,12 @@ def _same_filter(nq, dq, Dq, nh, dh, Dh, m):
 
 
 # One RDOB's sample, in three parts (the compiled loop calls them in turn):
-#     w = P_n^-1 y_hat - z^-m u;  d_hat = aN (nq/dq) z^-Dq d_hat + (1 - aN) (nh/dh) z^-Dh w.
-# The per-sample parts are inlined into the loop and call nothing, so that numba drops
-# the reference counts of the arrays they take (a call left in them, or an array taken
-# out of a tuple, costs two atomic counts per array every sample: a fifth of the time);
-# the block part runs once every ``block`` samples.
+#     w = P_n^-1 y_hat - z^-m u;  d_hat = aN (nq/dq) z^-Dq d_hat + (1 - aN) (nh/dh) z^-Dh w,
+# the block part once every ``block`` samples. (Inlining them, inline="always", ran no
+# faster and took a third longer to compile.)
 
 
-@njit(cache=True, fastmath={"contract"}, inline="always")
+@njit(cache=True, fastmath={"contract"})
 def _rdob_w(k, yhat, Ai, Bi, Ci, Di, xi, tmpi, m, hw, u_hist, w, nc):
     """w[k] = P_n^-1 y_hat - u[k - m] into the mirrored ring ``hw`` (and ``w``); ``xi``
     the inverse's state, ``tmpi`` its scratch; u_hist the applied input."""
@@ -244,7 +242,7 @@ def _rdob_block(k, aN, Dq, Dh, block, same, nq, nh, hw, hd, hv, fq, fh, nc):
         _fir_ahead(hw, _window_top(hw, last - Dh, block), nh, fh, block, nc)
 
 
-@njit(cache=True, fastmath={"contract"}, inline="always")
+@njit(cache=True, fastmath={"contract"})
 def _rdob_dhat(k, aN, block, same, dq, dh, yq, yh, fq, fh, hd, sq, sh, dhat, nc):
     """d_hat[k] from the block's FIR parts and the filters' recursions (output histories
     yq, yh), into ``dhat`` and the ring ``hd``; sq, sh scratch."""
