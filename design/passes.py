@@ -15,12 +15,14 @@ loop's problem convex with the other loop fixed (``RedesignSettings.sweeps``).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, ParamSpec, TypeVar
 
 import control
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from dualservo.design.convex import ConvexResult, QLimits, RdobDesignProblem, cosine_basis, evaluate_h, solve_rdob_q
 from dualservo.design.dualstage import DualStageDesign
@@ -63,6 +65,22 @@ OBJECTIVE_KEY = {"pes_variance": "pes_variance", "pes_variance_worst": "pes_vari
                  "harmonic_attenuation": "harmonic_max_abs_s"}
 # offsets [Hz] around an unresolved sensitivity peak added to the grid (both sides)
 PEAK_OFFSETS_HZ = np.array([0.0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4])
+
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def _one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """Run ``fn`` with one BLAS thread. Its linear algebra is many small matrices (the
+    plant set's frequency responses, by slycot, on grids of thousands of points), which
+    OpenBLAS's threads slow down: redesign_joint's redesign_inputs took 11.9 s (7.9 s of
+    processor time) with them and 5.0 s (3.3 s) with one, on 2 cores at load 5.5."""
+    @functools.wraps(fn)
+    def one_thread(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        with threadpool_limits(1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return one_thread
 
 
 class LimitBrokenError(DesignError):
@@ -181,6 +199,7 @@ def backed_off(limits: QLimits) -> QLimits:
     return replace(limits, back_off_db=BACK_OFF_DB, back_off_rel=BACK_OFF_REL)
 
 
+@_one_blas_thread
 def redesign_data(
     baseline: DualStageDesign,
     pv: control.StateSpace,
@@ -352,6 +371,7 @@ def _solve(pb: RdobDesignProblem, limits: QLimits, settings: RedesignSettings) -
     return solve_rdob_q(pb, limits, objective=settings.objective, solver=settings.solver, allow_inaccurate=True)
 
 
+@_one_blas_thread
 def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualStageDesign,
                     name: str) -> tuple[DualStageDesign, list[LoopStep]]:
     """Block-coordinate convex passes over ``settings.loops``, from ``start``.
@@ -444,6 +464,7 @@ class LoopRefinement:
     problem: RdobDesignProblem
 
 
+@_one_blas_thread
 def refine_design(data: RedesignData, settings: RedesignSettings, start: DualStageDesign, baseline: DualStageDesign,
                   name: str) -> tuple[DualStageDesign, list[LoopRefinement]]:
     """CasADi/IPOPT refinement of each redesigned loop's numerator, from ``start``
