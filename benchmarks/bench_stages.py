@@ -46,11 +46,13 @@ def main() -> int:
     parser.add_argument("problems", nargs="*", help="problem files (default: the redesign problems)")
     parser.add_argument("--before", required=True, help="python of the other checkout's venv")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--out", help="keep the reports here (before/, after/), to compare the results")
     args = parser.parse_args()
     problems = [Path(p) for p in args.problems] or [ROOT / "problems" / p for p in DEFAULT]
     pythons = {"before": args.before, "after": sys.executable}
     got: dict[tuple[str, str], list[dict[str, float]]] = {}
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = args.out or scratch
         for problem in problems:
             for rep in range(args.repeats):
                 for label, python in pythons.items():
