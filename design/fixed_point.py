@@ -639,15 +639,38 @@ def _tf_zpk(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray, f
 
 
 def _ss_zpk(A, B, C, D) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Zeros (padded with ``r`` at the origin), poles, gain and relative degree ``r`` of a
+    SISO state space, without its transfer-function polynomials.
+
+    The poles are the eigenvalues of ``A``, the zeros the finite generalised eigenvalues
+    of the system pencil ``([[A, B], [C, D]], diag(I, 0))`` (Emami-Naeini & Van Dooren,
+    Automatica 18 (1982) 415), both after balancing ``A``; the gain is fitted to the
+    state space's own response on the unit circle. ``scipy.signal.ss2zpk`` goes through
+    the characteristic polynomial, whose roots a 50-state controller (the MIMO LQG's
+    C_v) loses to its coefficients' rounding: its sections were off by 1e2 relative.
+    """
     A = np.asarray(A, float).reshape(len(A), -1) if len(A) else np.zeros((0, 0))
+    d = float(np.asarray(D, float).item())
     if A.size == 0:
-        return np.array([]), np.array([]), float(np.asarray(D, float).item()), 0
-    zeros, poles, k = sig.ss2zpk(
-        A, np.asarray(B, float), np.asarray(C, float), np.asarray(D, float)
-    )
-    zeros, k = np.atleast_1d(zeros), float(np.squeeze(k))
-    # relative degree r: k prod(z - z_i)/prod(z - p_i) = z^-r k z^r prod(z - z_i)/prod(z - p_i)
+        return np.array([]), np.array([]), d, 0
+    n = A.shape[0]
+    A, T = scipy.linalg.matrix_balance(A, permute=False)
+    B = np.linalg.solve(T, np.asarray(B, float).reshape(n, 1))
+    C = np.asarray(C, float).reshape(1, n) @ T
+    poles = np.linalg.eigvals(A)
+    pencil = np.block([[A, B], [C, np.array([[d]])]])
+    E = np.zeros_like(pencil)
+    E[:n, :n] = np.eye(n)
+    w = scipy.linalg.eigvals(pencil, E)
+    # the pencil's infinite eigenvalues (n + 1 - #zeros of them) come back as inf or as
+    # values of order 1/eps
+    scale = max(1.0, float(np.max(np.abs(poles))))
+    zeros = w[np.isfinite(w) & (np.abs(w) < 1e8 * scale)]
     r = poles.size - zeros.size
+    z = np.exp(2j * np.pi * (np.arange(16) + 0.5) / 33)  # 16 points on the upper half circle
+    h = (C @ np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (z.size, n, 1))))[:, 0, 0] + d
+    shape = np.prod(z[:, None] - zeros[None, :], axis=1) / np.prod(z[:, None] - poles[None, :], axis=1)
+    k = float(np.real(np.vdot(shape, h) / np.vdot(shape, shape)))
     return np.concatenate([zeros, np.zeros(r)]), poles, k, r
 
 
