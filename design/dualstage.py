@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal, TypeAlias
+from typing import Literal, Protocol
 
 import control
 import numpy as np
@@ -22,10 +22,10 @@ from dualservo.design.lti import close_plant, freqresp, gain, series
 from dualservo.design.margins import Margins, margin_grid, margins
 from dualservo.design.rdob import DisturbanceObserver
 
-if TYPE_CHECKING:
-    from dualservo.design.feedback import DecoupledController
-
-__all__ = ["LoopController", "FeedbackController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
+__all__ = [
+    "LoopController", "RealisedController", "FeedbackController", "DualStageDesign", "CLOSED_LOOP_INPUTS",
+    "CLOSED_LOOP_OUTPUTS",
+]
 
 CLOSED_LOOP_INPUTS = ("force_disturbance_A", "output_disturbance_track", "sensor_noise_track")
 CLOSED_LOOP_OUTPUTS = ("pes_track", "pzt_displacement_track", "vcm_input_A", "pzt_input_V")
@@ -52,9 +52,23 @@ class LoopController:
         return series(*blocks, gain(self.loop_gain, dt))
 
 
-FeedbackController: TypeAlias = "LoopController | GivenController | DecoupledController"
-"""A loop's feedback controller: the LQG/LTR recipe's, one the user gave, or one loop of
-the MIMO LQG (:mod:`design.feedback`, which builds on this module, hence the name only)."""
+class RealisedController(Protocol):
+    """A loop controller known by its realisation alone: one loop of the MIMO LQG
+    (:class:`design.feedback.DecoupledController`)."""
+
+    @property
+    def export_note(self) -> str:
+        """How the block is implemented (filters.json)."""
+        ...
+
+    def ss(self) -> control.StateSpace:
+        """The controller from its loop's error to its actuator's input."""
+        ...
+
+
+FeedbackController = LoopController | GivenController | RealisedController
+"""A loop's feedback controller: the LQG/LTR recipe's, one the user gave, or one known
+by its realisation (a loop of the MIMO LQG)."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +82,7 @@ class DualStageDesign:
     vcm, pzt : FeedbackController
         Baseline controllers ``C_v``, ``C_m`` (``pzt`` None for single stage): the
         LQG/LTR recipe's (:class:`LoopController`), given (:class:`GivenController`) or
-        a loop of the MIMO LQG (:class:`design.feedback.DecoupledController`).
+        a loop of the MIMO LQG (:class:`RealisedController`).
     pm_hat : control.StateSpace or None
         The PZT output estimate used to decouple the loops (the nominal PZT model; zero
         for the parallel structure, both controllers on ``e``).

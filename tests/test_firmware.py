@@ -145,6 +145,32 @@ def test_delta_sections_keep_roots_near_one():
     assert blk.dc_leading("q15", "df1")[0] == 1 and blk.dc_leading("q15", "delta")[0] == 0
 
 
+def test_a_high_order_state_space_block_keeps_its_response():
+    """A 48-state SISO controller with its poles clustered near z = 1 (radii 0.99-0.9999,
+    angles 0.002-0.3 rad: modes below 1.2 kHz at 25 kHz, as a servo controller's), a
+    relative degree of one: its sections reproduce the state space to 1e-9 relative, where the
+    transfer-function polynomials (scipy's ss2zpk) lose it entirely."""
+    rng = np.random.default_rng(12)
+    dt, n = 4e-5, 48
+    radius, angle = rng.uniform(0.99, 0.9999, n // 2), rng.uniform(0.002, 0.3, n // 2)
+    blocks = [r * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) for r, a in zip(radius, angle)]
+    T = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    A = T @ scipy.linalg.block_diag(*blocks) @ T.T
+    B, C = rng.standard_normal((n, 1)), rng.standard_normal((1, n))
+    block = {"realisation": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": [[0.0]],
+             "delay_samples": 0, "sample_time_s": dt}
+    f = np.linspace(1.0, 0.5 / dt - 1.0, 3000)
+    ref = doc_response(block, f)
+    fw, refused = firmware_blocks({"sample_time_s": dt, "candidates": {"c": {"k": block}}}, strict=False)
+    assert not refused, refused
+    got = fw["c"]["k"].response(f, dt)
+    assert np.max(np.abs(got - ref)) / np.max(np.abs(ref)) < 1e-9
+    z, p, k = sig.ss2zpk(A, B, C, np.zeros((1, 1)))
+    poly = k * np.prod(np.exp(2j * np.pi * f * dt)[:, None] - z, axis=1) / np.prod(
+        np.exp(2j * np.pi * f * dt)[:, None] - p, axis=1)
+    assert np.max(np.abs(poly - ref)) / np.max(np.abs(ref)) > 1e-6, "the polynomial route was expected to fail"
+
+
 def test_fixed_point_rounds_to_nearest_and_saturates():
     fx = fixed_point(np.array([0.5, -1.0, 1.0 - 2**-16]), 15)
     assert fx.shift == 1 and fx.q.tolist() == [8192, -16384, 16384]
