@@ -15,8 +15,6 @@ with the load average (the machine is shared: repeats and their median).
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import argparse
 import os
 import subprocess
@@ -24,6 +22,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np

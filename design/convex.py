@@ -289,6 +289,7 @@ class ConvexResult:
     limits: QLimits
     achieved: dict[str, float]
     duals: dict[str, np.ndarray] = field(default_factory=dict)
+    deferred: tuple[str, ...] = ()
 
 
 # Clarabel's supernodal LDL (faer) with at most 3 refinement steps a solve: the
@@ -313,6 +314,7 @@ def solve_rdob_q(
     verbose: bool = False,
     allow_inaccurate: bool = False,
     solver_options: dict | None = None,
+    defer: bool = True,
 ) -> ConvexResult:
     """Solve the SOCP under ``limits`` (and the problem's own mismatch bound ``h_bound``);
     raise :class:`InfeasibleError` naming the constraint groups that make it infeasible,
@@ -320,40 +322,142 @@ def solve_rdob_q(
 
     ``allow_inaccurate``: return an ``optimal_inaccurate`` end (its ``status`` says so)
     for the caller to verify, instead of raising. ``solver_options``: passed to the
-    solver (default :data:`SOLVER_OPTIONS` for it)."""
+    solver (default :data:`SOLVER_OPTIONS` for it). ``defer``: first solve without the
+    peak, stroke and low-band limits if all are well inside their values at the
+    linearisation point, and keep that solution if it meets them strictly
+    (:data:`DEFER_BELOW`); the optimum is the same. The ``solve_time_s`` and
+    ``iterations`` reported are the sums over the solves."""
     limits = QLimits() if limits is None else limits
     groups = _build(pb, objective, limits)
     c, obj, cons = groups["_c"], groups["_objective"], groups["_constraints"]
     # Scale the objective to about 1 at h = 0 (the variances are ~1e-3 track^2); the
     # objective and the duals are reported unscaled.
     scale = _objective_scale(pb, objective)
-    prob = cp.Problem(cp.Minimize(scale * obj), groups["_definitions"] + [x for v in cons.values() for x in v])
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # an inaccurate end is raised below, by status
-            opts = SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options
-            prob.solve(solver=solver, verbose=verbose, **opts)
-    except cp.error.SolverError as exc:
-        # A numerical failure is often a feasible set that is empty or has no interior:
-        # name the constraint groups whose removal alone lets the solve succeed.
-        names = _culprits(pb, objective, limits, solver, strict=True)
-        hint = f" (it succeeds without: {', '.join(names)}; the limits leave little or no room)" if names else ""
-        raise SolverError(f"{solver} failed on the Q-filter problem{hint}: {exc}", "solver_error") from exc
-    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
-        raise InfeasibleError(
-            "the Q-filter problem is infeasible", _culprits(pb, objective, limits, solver)
-        )
-    if prob.status != cp.OPTIMAL and not (allow_inaccurate and prob.status == cp.OPTIMAL_INACCURATE):
-        raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
-    cv = np.asarray(c.value, float)
-    stats = prob.solver_stats
-    # shadow prices per unit of each limit as named (the stroke cones are in track, their limits in %TP)
-    duals = {name: np.concatenate([_flat(x.dual_value) for x in v]) / scale / (100 if name.endswith("_pct") else 1)
+    opts = SOLVER_OPTIONS.get(solver, {}) if solver_options is None else solver_options
+    deferred = _deferrable(pb, limits) if defer else ()
+    solve_time, iterations = 0.0, 0
+    while True:
+        kept = [x for name, v in cons.items() if _group(name) not in deferred for x in v]
+        prob = cp.Problem(cp.Minimize(scale * obj), groups["_definitions"] + kept)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # an inaccurate end is raised below, by status
+                prob.solve(solver=solver, verbose=verbose, **opts)
+        except cp.error.SolverError as exc:
+            if deferred:
+                deferred = ()  # the whole problem, as posed, decides
+                continue
+            # A numerical failure is often a feasible set that is empty or has no interior:
+            # name the constraint groups whose removal alone lets the solve succeed.
+            names = _culprits(pb, objective, limits, solver, strict=True)
+            hint = f" (it succeeds without: {', '.join(names)}; the limits leave little or no room)" if names else ""
+            raise SolverError(f"{solver} failed on the Q-filter problem{hint}: {exc}", "solver_error") from exc
+        stats = prob.solver_stats
+        solve_time += float(stats.solve_time or 0.0)
+        iterations += int(stats.num_iters or 0)
+        # (a problem without some limits that is infeasible is infeasible with them too)
+        if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+            raise InfeasibleError(
+                "the Q-filter problem is infeasible", _culprits(pb, objective, limits, solver)
+            )
+        if deferred and prob.status != cp.OPTIMAL:
+            deferred = ()  # only an accurate optimum without them stands for the optimum with them
+            continue
+        if prob.status != cp.OPTIMAL and not (allow_inaccurate and prob.status == cp.OPTIMAL_INACCURATE):
+            raise SolverError(f"{solver} ended with status {prob.status!r} on the Q-filter problem", str(prob.status))
+        cv = np.asarray(c.value, float)
+        # A limit left out holds strictly at the optimum without it: then that point is
+        # the optimum with it too. Any other is put back and the problem solved again.
+        if all(r <= 1 - DEFER_MARGIN for n, r in _inner_ratios(pb, limits, cv).items() if n in deferred):
+            break
+        deferred = ()
+    # shadow prices per unit of each limit as named (the stroke cones are in track, their limits in %TP);
+    # a limit left out is inactive at the optimum: its dual is zero
+    duals = {name: np.concatenate([np.zeros(x.size) if _group(name) in deferred else _flat(x.dual_value) for x in v])
+             / scale / (100 if name.endswith("_pct") else 1)
              for name, v in cons.items() if v}
     return ConvexResult(
         cv, fir_from_coefficients(cv), float(prob.value) / scale, prob.status, solver,
-        float(stats.solve_time or 0.0), stats.num_iters, limits, evaluate(pb, cv), duals,
+        solve_time, iterations, limits, evaluate(pb, cv), duals, deferred,
     )
+
+
+# Limits a solve may leave out: the peak, stroke and low-band limits when every one of
+# them is well inside its value at the linearisation point (its convex constraint below
+# DEFER_BELOW of its limit there). The solution without them stands only if it is an
+# accurate optimum and each holds there below 1 - DEFER_MARGIN of its limit (then it is
+# the optimum with them too); otherwise the whole problem is solved. All or none: on
+# redesign_joint's PZT problem Clarabel solved it without all three in 34 iterations
+# instead of 49, the optimum the same to 1e-9, but without the stroke and low-band cones
+# alone it failed.
+DEFER_BELOW = 0.9
+DEFER_MARGIN = 1e-6
+_STROKE = ("pzt_stroke_peak_epigraph", "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct")
+
+
+def _group(name: str) -> str:
+    """The deferrable unit a constraint group belongs to (the stroke limits share variables)."""
+    return "pzt_stroke" if name in _STROKE else name
+
+
+def _deferrable(pb: RdobDesignProblem, limits: QLimits) -> tuple[str, ...]:
+    """The limits well inside their value at the problem's linearisation point (none
+    under approximation (31), which has no point)."""
+    if pb.at is None:
+        return ()
+    h, hh, hm = pb.at
+    ratios = _inner_ratios(pb, limits, h=h, hh=hh, hm=hm)
+    return tuple(ratios) if all(r < DEFER_BELOW for r in ratios.values()) else ()
+
+
+def _inner_ratios(pb: RdobDesignProblem, limits: QLimits, c: np.ndarray | None = None, *,
+                  h: np.ndarray | None = None, hh: np.ndarray | None = None,
+                  hm: np.ndarray | None = None) -> dict[str, float]:
+    """Each deferrable limit's convex constraint (as :func:`_build` poses it, with the
+    denominators of the linearisation point) as the largest ratio of its left side to its
+    right at coefficients ``c`` (or numerator values ``h, hh``): 1 on the boundary,
+    inf where the affine lower bound of a denominator is not positive."""
+    if c is not None:
+        h, hh = cosine_basis(pb.f_hz, pb.dt, pb.n_taps) @ c, cosine_basis(pb.f_harm, pb.dt, pb.n_taps) @ c
+    assert h is not None and hh is not None
+
+    def ratio(lhs: np.ndarray, rhs: np.ndarray) -> float:
+        rhs = np.broadcast_to(rhs, lhs.shape)
+        return float(np.max(np.where(rhs > 0, lhs / np.where(rhs > 0, rhs, 1.0), np.inf))) if lhs.size else 0.0
+
+    def low(beta: np.ndarray, h0: np.ndarray, x: np.ndarray) -> np.ndarray:
+        if pb.at is None:
+            return np.ones_like(x)
+        d0 = 1 + beta * h0
+        u = d0 / np.abs(d0)
+        return np.real(np.conj(u)) + np.real(np.conj(u) * beta) * x
+
+    out: dict[str, float] = {}
+    h0 = None if pb.at is None else pb.at[0]
+    peak_db = limits.solved("peak_sensitivity_db")
+    if peak_db is not None:
+        lim = 10 ** (peak_db / 20)
+        rows = [(pb.s0, pb.beta)] + ([] if pb.robust is None else list(zip(pb.robust.s0, pb.robust.beta)))
+        out["peak_sensitivity_db"] = max(
+            ratio(np.abs(s0 * (1 - pb.g * h)), lim * low(beta, h0 if h0 is not None else h, h)) for s0, beta in rows)
+    s3, speak = limits.solved("pzt_stroke_3sigma_pct"), limits.solved("pzt_stroke_peak_pct")
+    share = limits.solved("pzt_low_band_share")
+    if pb.ym is not None:
+        den = 1.0 if pb.at is None else np.abs(1 + pb.beta * pb.at[0])
+        den_h = 1.0 if pb.at is None else np.abs(1 + pb.beta_harm * pb.at[1])
+        y = pb.ym.a + pb.ym.b * h
+        sigma3 = 3 * float(np.sqrt(np.sum(pb.weight * np.abs(y / den) ** 2)))
+        if s3 is not None or speak is not None:
+            r = 0.0 if s3 is None else sigma3 / s3
+            if speak is not None:
+                peak = float(np.sum(np.sqrt(2 * pb.p_harm) / den_h * np.abs(pb.ym.a_harm + pb.ym.b_harm * hh)))
+                r = max(r, (peak + sigma3) / speak)
+            out["pzt_stroke"] = r
+        if share is not None and pb.low_band_hz is not None:
+            sel = pb.f_hz <= pb.low_band_hz
+            out["pzt_low_band_share"] = ratio(np.abs(y[sel]), share * np.abs(pb.one_minus_s_base[sel])
+                                              * low(pb.beta, h0 if h0 is not None else h, h)[sel])
+    return out
 
 
 def _plant_variances(pb: RdobDesignProblem, robust: RobustPlants, s, sh, h, hh, *, exact: bool) -> dict[str, float]:

@@ -243,3 +243,33 @@ def test_stroke_3sigma_limit_with_a_peak_limit_is_one_cone():
     peak = 0.99 * free.achieved["pzt_stroke_peak_pct"]
     p_only = solve_rdob_q(pb, QLimits(pzt_stroke_peak_pct=peak))
     assert p_only.achieved["pzt_stroke_peak_pct"] <= peak * (1 + 1e-5)
+
+
+def test_a_solve_without_the_inactive_limits_has_the_same_optimum():
+    # The peak, stroke and low-band limits well inside their values at the linearisation
+    # point are left out of the first solve; its point meets them strictly, so it is the
+    # optimum with them: the same coefficients as the whole problem's, to solver tolerance.
+    b = _small(loops=("pzt",))
+    base = b.candidates[b.baseline_name]
+    pb0 = loop_problem(*_inputs(b), base, "pzt", reference=base)
+    q = base.pzt_dob.q_filter
+    pb = pb0.linearised_at(*(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid)))
+    lim = QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=40.0, pzt_stroke_3sigma_pct=40.0,
+                  pzt_stroke_peak_pct=40.0, pzt_low_band_share=2.0)
+    fast = solve_rdob_q(pb, lim)
+    whole = solve_rdob_q(pb, lim, defer=False)
+    assert fast.deferred == ("peak_sensitivity_db", "pzt_stroke", "pzt_low_band_share")
+    assert whole.deferred == ()
+    assert fast.iterations < whole.iterations
+    assert fast.objective == pytest.approx(whole.objective, rel=1e-7)
+    assert np.max(np.abs(fast.coefficients - whole.coefficients)) <= 1e-5 * np.max(np.abs(whole.coefficients))
+    # the limits left out are inactive: zero duals, of the whole problem's shapes
+    for name, d in whole.duals.items():
+        assert fast.duals[name].shape == d.shape
+    assert not np.any(fast.duals["peak_sensitivity_db"])
+    # a limit near its value at the point is not left out (or is put back): the same optimum again
+    tight = replace(lim, pzt_stroke_3sigma_pct=0.98 * whole.achieved["pzt_stroke_3sigma_pct"])
+    r, r_whole = solve_rdob_q(pb, tight), solve_rdob_q(pb, tight, defer=False)
+    assert r.deferred == ()
+    assert r.objective == pytest.approx(r_whole.objective, rel=1e-7)
+    assert float(r.duals["pzt_stroke_3sigma_pct"][0]) > 0  # and it binds
