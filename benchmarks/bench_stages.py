@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -28,17 +29,23 @@ RUN = "import sys; from dualservo.cli import main; sys.exit(main())"
 STAGES = ("design", "convex", "refinement", "margins", "validation", "simulation_only", "quantisation", "total")
 
 
-def run_once(python: str, problem: Path, out: Path) -> tuple[dict[str, float], float, float]:
-    """``dualservo run problem`` with ``python``: its stage times, the wall time of the
-    whole process (start-up and numba's cache included) [s], and the load before it."""
+def run_once(python: str, problem: Path, out: Path) -> tuple[dict[str, float], float, float, float]:
+    """``dualservo run problem`` with ``python``: its stage times, the wall and processor
+    (user + system, all its threads) time of the whole process (start-up and numba's
+    cache included) [s], and the load before it."""
     load = os.getloadavg()[0]
-    t = time.perf_counter()
-    subprocess.run([python, "-c", RUN, "run", "--quiet", "--out", str(out), str(problem)], check=False,
+    # --force where the checkout keeps unchanged outputs (dualservo.reuse), so that every run computes
+    probe = subprocess.run([python, "-c", "import dualservo.reuse"], capture_output=True)
+    force = ["--force"] if probe.returncode == 0 else []
+    t, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run([python, "-c", RUN, "run", *force, "--quiet", "--out", str(out), str(problem)], check=False,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     result = out / problem.stem / "result.json"
     timings = json.loads(result.read_text())["timings_s"] if result.exists() else {}
-    return timings, wall, load
+    return timings, wall, cpu, load
 
 
 def main() -> int:
@@ -56,15 +63,15 @@ def main() -> int:
         for problem in problems:
             for rep in range(args.repeats):
                 for label, python in pythons.items():
-                    timings, wall, load = run_once(python, problem, Path(tmp) / label)
-                    timings["process wall"] = wall
+                    timings, wall, cpu, load = run_once(python, problem, Path(tmp) / label)
+                    timings["process wall"], timings["process cpu"] = wall, cpu
                     got.setdefault((problem.stem, label), []).append(timings)
-                    print(f"{problem.stem} {label} run {rep + 1}: {wall:.1f} s wall at load {load:.2f}"
+                    print(f"{problem.stem} {label} run {rep + 1}: {wall:.1f} s wall, {cpu:.1f} s cpu at load {load:.2f}"
                           + ("" if "total" in timings else " (no result.json: the run failed)"), flush=True)
     print(f"\nstage times [s], median of {args.repeats} run(s) each, the two checkouts in turn")
     print(f"{'problem':<20} {'stage':<16} {'before':>8} {'after':>8} {'after/before':>12}")
     for problem in problems:
-        for stage in (*STAGES, "process wall"):
+        for stage in (*STAGES, "process wall", "process cpu"):
             rows = [[t[stage] for t in got[(problem.stem, label)] if stage in t] for label in pythons]
             if not all(rows):
                 continue
