@@ -35,11 +35,13 @@ def run_once(python: str, problem: Path, out: Path) -> tuple[dict[str, float], f
     cache included) [s], and the load before it."""
     load = os.getloadavg()[0]
     # --force where the checkout keeps unchanged outputs (dualservo.reuse), so that every run computes
-    probe = subprocess.run([python, "-c", "import dualservo.reuse"], capture_output=True)
+    # run outside any checkout, so that each python imports its own installed dualservo
+    out.mkdir(parents=True, exist_ok=True)
+    probe = subprocess.run([python, "-c", "import dualservo.reuse"], capture_output=True, cwd=out)
     force = ["--force"] if probe.returncode == 0 else []
     t, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
-    subprocess.run([python, "-c", RUN, "run", *force, "--quiet", "--out", str(out), str(problem)], check=False,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run([python, "-c", RUN, "run", *force, "--quiet", "--out", str(out), str(problem.resolve())],
+                   check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=out)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)

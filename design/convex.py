@@ -314,7 +314,7 @@ def solve_rdob_q(
     verbose: bool = False,
     allow_inaccurate: bool = False,
     solver_options: dict | None = None,
-    defer: bool = True,
+    defer: bool = False,
 ) -> ConvexResult:
     """Solve the SOCP under ``limits`` (and the problem's own mismatch bound ``h_bound``);
     raise :class:`InfeasibleError` naming the constraint groups that make it infeasible,
@@ -322,7 +322,8 @@ def solve_rdob_q(
 
     ``allow_inaccurate``: return an ``optimal_inaccurate`` end (its ``status`` says so)
     for the caller to verify, instead of raising. ``solver_options``: passed to the
-    solver (default :data:`SOLVER_OPTIONS` for it). ``defer``: first solve without the
+    solver (default :data:`SOLVER_OPTIONS` for it). ``defer`` (off by default, see
+    :data:`DEFER_BELOW`): first solve without the
     peak, stroke and low-band limits if all are well inside their values at the
     linearisation point, and keep that solution if it meets them strictly
     (:data:`DEFER_BELOW`); the optimum is the same. The ``solve_time_s`` and
@@ -389,7 +390,10 @@ def solve_rdob_q(
 # the optimum with them too); otherwise the whole problem is solved. All or none: on
 # redesign_joint's PZT problem Clarabel solved it without all three in 34 iterations
 # instead of 49, the optimum the same to 1e-9, but without the stroke and low-band cones
-# alone it failed.
+# alone it failed. Off by default: on redesign_joint the optimum moved by 1.7e-9 relative,
+# and the refinement from it (IPOPT stopped at its 60 iterations) then ended infeasible and
+# kept the convex FIR, where from the whole problem's optimum it gives an IIR (PES 3 sigma
+# 9.154 %TP): the refinement, not the convex optimum, is that sensitive.
 DEFER_BELOW = 0.9
 DEFER_MARGIN = 1e-6
 _STROKE = ("pzt_stroke_peak_epigraph", "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct")

@@ -256,8 +256,8 @@ def test_a_solve_without_the_inactive_limits_has_the_same_optimum():
     pb = pb0.linearised_at(*(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid)))
     lim = QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=40.0, pzt_stroke_3sigma_pct=40.0,
                   pzt_stroke_peak_pct=40.0, pzt_low_band_share=2.0)
-    fast = solve_rdob_q(pb, lim)
-    whole = solve_rdob_q(pb, lim, defer=False)
+    fast = solve_rdob_q(pb, lim, defer=True)
+    whole = solve_rdob_q(pb, lim)
     assert fast.deferred == ("peak_sensitivity_db", "pzt_stroke", "pzt_low_band_share")
     assert whole.deferred == ()
     assert fast.iterations < whole.iterations
@@ -269,7 +269,7 @@ def test_a_solve_without_the_inactive_limits_has_the_same_optimum():
     assert not np.any(fast.duals["peak_sensitivity_db"])
     # a limit near its value at the point is not left out (or is put back): the same optimum again
     tight = replace(lim, pzt_stroke_3sigma_pct=0.98 * whole.achieved["pzt_stroke_3sigma_pct"])
-    r, r_whole = solve_rdob_q(pb, tight), solve_rdob_q(pb, tight, defer=False)
+    r, r_whole = solve_rdob_q(pb, tight, defer=True), solve_rdob_q(pb, tight)
     assert r.deferred == ()
     assert r.objective == pytest.approx(r_whole.objective, rel=1e-7)
     assert float(r.duals["pzt_stroke_3sigma_pct"][0]) > 0  # and it binds
