@@ -36,6 +36,7 @@ from typing import Literal
 import control
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.errors import DesignError
@@ -346,6 +347,11 @@ def tune(start: LqgWeights, data: PredictionData, spec: TuningSpec) -> TuningRes
         ``start`` names an unknown variable or lies outside its bounds, or its LQG
         cannot be designed.
     """
+    with threadpool_limits(1, user_api="blas"):  # small matrices: a second BLAS thread only waits
+        return _tune(start, data, spec)
+
+
+def _tune(start: LqgWeights, data: PredictionData, spec: TuningSpec) -> TuningResult:
     t0 = time.perf_counter()
     known = variable_names(start)
     for name in spec.variables:

@@ -385,10 +385,52 @@ class DiscreteResponse:
 PlantResponse = ZohResponse | DiscreteResponse
 
 
+# Memos of what a design's optimisation asks again at every point: the plant set's
+# models and their responses on a fixed grid (the variance grid, the harmonics), the RDOB
+# terms there. Keyed by value (plants) or by identity and grid (evaluators, RDOBs: the
+# object is held in the entry, so its id is not reused while cached); bounded.
+_MEMO_SIZE = 512
+_zoh_memo: dict[tuple[Plant, float], PlantResponse] = {}
+_unit_memo: dict[Plant, Plant] = {}
+_grid_memo: dict[tuple, tuple[object, np.ndarray, object]] = {}
+
+
+def _bounded(memo: dict) -> dict:
+    if len(memo) >= _MEMO_SIZE:
+        memo.clear()
+    return memo
+
+
+def _on_grid(obj: object, tag: str, f: np.ndarray, compute: Callable[[], object]) -> object:
+    """``compute()``, the response of the fixed ``obj`` on the grid ``f``, memoised."""
+    key = (id(obj), tag, f.size, hash(f.tobytes()))
+    hit = _grid_memo.get(key)
+    if hit is not None and hit[0] is obj and np.array_equal(hit[1], f):
+        return hit[2]
+    value = compute()
+    for a in value if isinstance(value, tuple) else (value,):
+        if isinstance(a, np.ndarray):
+            a.setflags(write=False)  # shared by every later call
+    _bounded(_grid_memo)[key] = (obj, f.copy(), value)
+    return value
+
+
 def zoh_response(plant: Plant, dt: float) -> PlantResponse:
     """The :class:`ZohResponse` of ``plant`` at sample time ``dt`` [s] (the model of
     :func:`design.plants.discretize`, delay split the same way); a
-    :class:`DiscreteResponse` of that model for a state-space plant or a multirate input."""
+    :class:`DiscreteResponse` of that model for a state-space plant or a multirate input.
+    Memoised by value (plants are frozen); an unhashable plant is formed every call."""
+    try:
+        key = (plant, float(dt))
+        hit = _zoh_memo.get(key)
+    except TypeError:  # a multirate filter without a hash
+        return _zoh_response(plant, dt)
+    if hit is None:
+        hit = _bounded(_zoh_memo)[key] = _zoh_response(plant, dt)
+    return hit
+
+
+def _zoh_response(plant: Plant, dt: float) -> PlantResponse:
     if not isinstance(plant, ModalPlant) or plant.multirate is not None:
         return DiscreteResponse(siso_response(discretize(plant, dt)))
     A, B, C, D = continuous_ss(plant)
@@ -437,9 +479,9 @@ class ControllerResponses:
             f: np.ndarray) -> np.ndarray:
         if dob is None or inverse is None:
             return c0
-        q = dob.q_filter.response(f, self.dt)
+        q, inv = _on_grid(dob, "q, inverse", f, lambda: (dob.q_filter.response(f, self.dt), inverse(f)))  # type: ignore[misc]
         zm = np.exp(-2j * np.pi * f * self.dt * dob.rel_degree)
-        return equivalent_controller_response(c0, q, inverse(f), zm)
+        return equivalent_controller_response(c0, q, inv, zm)
 
     def vcm(self, f_hz: np.ndarray) -> np.ndarray:
         """``C_v`` (``C_v,eq`` with the VCM RDOB) on ``f_hz`` [Hz]."""
@@ -618,10 +660,21 @@ def _distinct(plants: Sequence[Plant]) -> tuple[list[Plant], np.ndarray, np.ndar
     keys: dict[Plant, int] = {}
     index, gains = [], []
     for p in plants:
-        k = replace(p, loop_gain=1.0)
+        k = _unit_gain(p)
         index.append(keys.setdefault(k, len(keys)))
         gains.append(p.loop_gain)
     return list(keys), np.array(index, int), np.array(gains, float)
+
+
+def _unit_gain(p: Plant) -> Plant:
+    """``p`` at loop gain 1 (memoised: forming a plant checks its realisation)."""
+    try:
+        hit = _unit_memo.get(p)
+    except TypeError:
+        return replace(p, loop_gain=1.0)
+    if hit is None:
+        hit = _bounded(_unit_memo)[p] = replace(p, loop_gain=1.0)
+    return hit
 
 
 class _BaseLoops:
@@ -912,14 +965,20 @@ def plant_set_responses(design: DualStageDesign, cases: Sequence[PlantCase], dt:
         ctrl = controller_responses(design)
         r = ctrl(f)
         vd, vi, vg = _distinct([c.vcm for c in cases])
-        pv = np.array([zoh_response(p, dt)(f) for p in vd])[vi] * vg[:, None]
+        pv = np.array([_plant_on_grid(p, dt, f) for p in vd])[vi] * vg[:, None]
         if not design.dual_stage:
             s = 1 / (1 + r["cv"][None] * pv)
             return PlantSetResponses(f, s, np.zeros_like(s), pv)
         if any(c.pzt is None for c in cases):
             raise ValueError("a dual-stage design's plant set needs a PZT model in every case")
         pd, pi, pg = _distinct([c.pzt for c in cases if c.pzt is not None])
-        pm = np.array([zoh_response(p, dt)(f) for p in pd])[pi] * pg[:, None]
+        pm = np.array([_plant_on_grid(p, dt, f) for p in pd])[pi] * pg[:, None]
         lm = r["cm"][None] * pm
         s = 1 / (1 + r["cv"][None] * pv * (1 + r["pm_hat"] * r["cm"])[None] + lm)
         return PlantSetResponses(f, s, -lm * s, pv)
+
+
+def _plant_on_grid(plant: Plant, dt: float, f: np.ndarray) -> np.ndarray:
+    """``plant``'s ZOH response on ``f``, memoised for a grid asked again."""
+    model = zoh_response(plant, dt)
+    return _on_grid(model, "plant", f, lambda: model(f))  # type: ignore[return-value]

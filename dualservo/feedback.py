@@ -14,6 +14,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from dualservo.build import Built
 from dualservo.design.dualstage import DualStageDesign
@@ -103,51 +104,55 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     fb = p.feedback
     assert fb is not None
     t0 = time.perf_counter()
-    try:
-        start = start_weights(built)
-        data = prediction_data(built)
-        model = built.disturbances
-        assert model is not None
-        h2 = nrro_h2_limit(discretize(built.vcm_plant, built.dt), discretize(built.pzt_plant, built.dt), model)
-        spec = TuningSpec(tuple(fb.optimise), tuple(fb.lower), tuple(fb.upper),
-                          MarginRequirement(fb.gain_margin_db, fb.phase_margin_deg),
-                          p.validation.stroke_limit_track, fb.objective, fb.max_evaluations, fb.step)
-        modelled = np.zeros(0, int)
-        if fb.model_harmonics:
-            first = evaluate(start, data, spec)
-            modelled = residual_harmonics(first.design, data, fb.model_harmonics)
-            data = replace(data, design_plant=with_harmonics(
-                data.design_plant, data.harmonics_hz[modelled], data.rro_power[modelled], built.dt,
-                bandwidth_hz=fb.harmonic_bandwidth_hz), _cache={})
-        result: TuningResult | None = None
-        if fb.optimise:
-            result = tune(start, data, spec)
-            best = result.best
-        else:
-            best = evaluate(start, data, spec)
-        if not best.feasible:
-            raise _infeasible(path, "feedback.optimise" if fb.optimise else "feedback", best, spec,
-                              f"{result.evaluations} points evaluated" if result is not None else "the start")
-        timings["tuning"] = time.perf_counter() - t0
-        t = time.perf_counter()
-        reductions = [_reduction(best, data, spec, order) for order in fb.reduction_orders]
-        reduced_result: TuningResult | None = None
-        reduced: Point | None = None
-        if fb.firmware_order is not None:
-            # the implementable controller optimised at its own order, from the full order's optimum
-            rspec = replace(spec, order=fb.firmware_order, max_evaluations=fb.reduced_max_evaluations,
-                            step=spec.step / 3)
+    # one BLAS thread: the design's matrices are 2x2 to ~150x150, on which a second thread
+    # on a shared machine only waits (the redesign_feedback design: 21 s against 45 s,
+    # measured back to back at load 3)
+    with threadpool_limits(1, user_api="blas"):
+        try:
+            start = start_weights(built)
+            data = prediction_data(built)
+            model = built.disturbances
+            assert model is not None
+            h2 = nrro_h2_limit(discretize(built.vcm_plant, built.dt), discretize(built.pzt_plant, built.dt), model)
+            spec = TuningSpec(tuple(fb.optimise), tuple(fb.lower), tuple(fb.upper),
+                              MarginRequirement(fb.gain_margin_db, fb.phase_margin_deg),
+                              p.validation.stroke_limit_track, fb.objective, fb.max_evaluations, fb.step)
+            modelled = np.zeros(0, int)
+            if fb.model_harmonics:
+                first = evaluate(start, data, spec)
+                modelled = residual_harmonics(first.design, data, fb.model_harmonics)
+                data = replace(data, design_plant=with_harmonics(
+                    data.design_plant, data.harmonics_hz[modelled], data.rro_power[modelled], built.dt,
+                    bandwidth_hz=fb.harmonic_bandwidth_hz), _cache={})
+            result: TuningResult | None = None
             if fb.optimise:
-                reduced_result = tune(best.weights, data, rspec)
-                reduced = reduced_result.best
+                result = tune(start, data, spec)
+                best = result.best
             else:
-                reduced = evaluate(best.weights, data, rspec)
-            if not reduced.feasible:
-                raise _infeasible(path, "feedback.firmware_order", reduced, rspec,
-                                  f"at order {fb.firmware_order}")
-        timings["reduction"] = time.perf_counter() - t
-    except DesignError as exc:
-        raise _error(path, exc) from None
+                best = evaluate(start, data, spec)
+            if not best.feasible:
+                raise _infeasible(path, "feedback.optimise" if fb.optimise else "feedback", best, spec,
+                                  f"{result.evaluations} points evaluated" if result is not None else "the start")
+            timings["tuning"] = time.perf_counter() - t0
+            t = time.perf_counter()
+            reductions = [_reduction(best, data, spec, order) for order in fb.reduction_orders]
+            reduced_result: TuningResult | None = None
+            reduced: Point | None = None
+            if fb.firmware_order is not None:
+                # the implementable controller optimised at its own order, from the full order's optimum
+                rspec = replace(spec, order=fb.firmware_order, max_evaluations=fb.reduced_max_evaluations,
+                                step=spec.step / 3)
+                if fb.optimise:
+                    reduced_result = tune(best.weights, data, rspec)
+                    reduced = reduced_result.best
+                else:
+                    reduced = evaluate(best.weights, data, rspec)
+                if not reduced.feasible:
+                    raise _infeasible(path, "feedback.firmware_order", reduced, rspec,
+                                      f"at order {fb.firmware_order}")
+            timings["reduction"] = time.perf_counter() - t
+        except DesignError as exc:
+            raise _error(path, exc) from None
     designs: dict[str, DualStageDesign] = {}
     for c in p.candidates:
         if c.source == "feedback":
