@@ -90,6 +90,7 @@ class _BlockResponses:
         self.unit_delay = delay_response(f, dt, 1)
         self._store: dict[tuple[str, str, str], np.ndarray] = {}
         self._keys: dict[int, tuple[dict, str]] = {}
+        self._bare: dict[tuple[str, str, str], tuple[DualStageDesign, np.ndarray]] = {}
 
     def key(self, block: dict) -> str:
         """:func:`_block_key`, memoised by identity (the documents outlive the analysis)."""
@@ -111,6 +112,17 @@ class _BlockResponses:
         if k not in self._store:
             self._store[k] = np.array(blk.comb_loop_gain(self.f, self.dt, fmt, form))
         return float(self._store[k])
+
+    def bare(self, design: DualStageDesign, prefix: str) -> np.ndarray:
+        """A design's bare controller ``prefix`` on ``f`` (in double: no variant changes
+        it), once per design; a state space of some fifty states (the MIMO LQG's loops,
+        exported as ss) costs 0.1 s a grid."""
+        k = (f"bare:{id(design)}", prefix, "")
+        hit = self._bare.get(k)
+        if hit is None or hit[0] is not design:
+            bare = design.bare_controller(prefix)
+            hit = self._bare[k] = (design, ss_response(bare.A, bare.B, bare.C, bare.D, self.f, self.dt))
+        return hit[1]
 
     def get(self, blk: SosBlock | RdobBlock, block: dict, fmt: str, form: Form) -> np.ndarray:
         k = (self.key(block), fmt, form if fmt != "float" else "")
@@ -171,8 +183,11 @@ class _Quantised:
                 for name in chain:
                     c0 = c0 * self.block(name, f)
             else:  # a block was refused: the design's controller, the exported blocks quantised
-                bare = d.bare_controller(prefix)
-                c0 = ss_response(bare.A, bare.B, bare.C, bare.D, f, dt)
+                if self.responses is not None and f is self.responses.f:
+                    c0 = self.responses.bare(d, prefix)
+                else:
+                    bare = d.bare_controller(prefix)
+                    c0 = ss_response(bare.A, bare.B, bare.C, bare.D, f, dt)
                 for name in chain:
                     if name in self.fw and name in self.names:
                         c0 = c0 * self.block(name, f) / self.block(name, f, quantised=False)
