@@ -11,7 +11,7 @@ into ``error: FILE: KEY: reason``, and the result record.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -36,13 +36,13 @@ from dualservo.design.margin_set import MarginRequirement, margin_set
 from dualservo.design.plants import discretize
 from dualservo.problem import ProblemError
 from dualservo.studies import KindResult, judge_candidates, simulated_result
-from dualservo.validation.bounds import benchmark_generalized_plant, nrro_h2_limit
+from dualservo.validation.bounds import NrroH2Limit, benchmark_generalized_plant, nrro_h2_limit
 from dualservo.validation.cache import RunCache
 from dualservo.validation.judge import published_comparison, summary_rows
 from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 from dualservo.validation.study_report import render_validation_report
 
-__all__ = ["run_feedback", "start_weights", "prediction_data"]
+__all__ = ["FeedbackDesign", "design_feedback", "run_feedback", "start_weights", "prediction_data"]
 
 
 def start_weights(built: Built) -> LqgWeights:
@@ -88,10 +88,52 @@ def _infeasible(path: str, key: str, pt: Point, spec: TuningSpec, what: str) -> 
     return ProblemError(path, [(key, f"{what}: no point met every constraint: " + "; ".join(parts))])
 
 
-def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
-                 cache: RunCache | None = None) -> KindResult:
-    """Kind ``feedback``: the MIMO LQG designed (and its weights optimised), reduced,
-    and every candidate judged on the plant set.
+@dataclass(frozen=True)
+class FeedbackDesign:
+    """What :func:`design_feedback` found: the optimisation at full order and at the
+    firmware order, the designs of the problem's candidates and the records around them.
+
+    Attributes
+    ----------
+    data : PredictionData
+        The plant set and disturbance model judged (the modelled harmonics included).
+    spec : TuningSpec
+    h2 : NrroH2Limit
+        The nominal plant's H2 limit.
+    best : Point
+        The full-order optimum (or the start, nothing optimised).
+    result, reduced_result : TuningResult or None
+        The optimisations (None: nothing optimised, or no firmware order).
+    reduced : Point or None
+        The firmware-order optimum.
+    reductions : list of dict
+        The full-order optimum reduced to each of ``reduction_orders``.
+    modelled : (n_k,) ndarray
+        Indices of the harmonics the Kalman filter models.
+    designs : dict of str to DualStageDesign
+        Every candidate's design.
+    """
+
+    data: PredictionData
+    spec: TuningSpec
+    h2: NrroH2Limit
+    best: Point
+    result: TuningResult | None
+    reduced: Point | None
+    reduced_result: TuningResult | None
+    reductions: list[dict]
+    modelled: np.ndarray
+    designs: dict[str, DualStageDesign]
+
+
+def design_feedback(built: Built, path: str, timings: dict) -> FeedbackDesign:
+    """Kind ``feedback``'s design: the MIMO LQG's weights optimised over the plant set,
+    its reductions, and the firmware-order controller optimised at its order; every
+    candidate's design. ``timings`` gets ``tuning``, ``reduction`` and ``design`` [s].
+
+    Runs on one BLAS thread: its matrices are 2x2 to ~150x150, on which a second thread
+    on a shared machine only waits (redesign_feedback's design: 21 s against 45 s,
+    measured back to back at load 3).
 
     Raises
     ------
@@ -104,9 +146,6 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     fb = p.feedback
     assert fb is not None
     t0 = time.perf_counter()
-    # one BLAS thread: the design's matrices are 2x2 to ~150x150, on which a second thread
-    # on a shared machine only waits (the redesign_feedback design: 21 s against 45 s,
-    # measured back to back at load 3)
     with threadpool_limits(1, user_api="blas"):
         try:
             start = start_weights(built)
@@ -163,6 +202,26 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         else:
             designs[c.name] = built.candidates[c.name]
     timings["design"] = time.perf_counter() - t0
+    return FeedbackDesign(data, spec, h2, best, result, reduced, reduced_result, reductions, modelled, designs)
+
+
+def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
+                 cache: RunCache | None = None) -> KindResult:
+    """Kind ``feedback``: :func:`design_feedback`, then every candidate judged on the
+    plant set.
+
+    Raises
+    ------
+    ProblemError
+        As :func:`design_feedback`.
+    """
+    p = built.problem
+    fb = p.feedback
+    assert fb is not None
+    fd = design_feedback(built, path, timings)
+    data, h2, best, result = fd.data, fd.h2, fd.best, fd.result
+    reduced, reduced_result, reductions, modelled, designs = (fd.reduced, fd.reduced_result, fd.reductions,
+                                                               fd.modelled, fd.designs)
     judged = judge_candidates(built, designs, timings, jobs=jobs, progress=progress, cache=cache)
     for cand in judged.candidates:
         nrpe = cand["metrics"]["nrpe_3sigma_pct"]

@@ -20,7 +20,7 @@ from dualservo.design.feedback import (
     mimo_lqg,
     with_harmonics,
 )
-from dualservo.design.feedback_tuning import TuningSpec, closed_loop_radius, predict, tune
+from dualservo.design.feedback_tuning import TuningSpec, closed_loop_radius, evaluate, predict, tune
 from dualservo.design.h2 import h2_limit
 from dualservo.design.lti import freqresp
 from dualservo.design.margin_set import MarginRequirement, plant_set_responses
@@ -193,3 +193,22 @@ def test_an_infeasible_specification_is_bad_input(tmp_path):
     assert len(out.errors) == 1 and "feedback.optimise" in out.errors[0], out.errors
     assert "gain_margin_db short by" in out.errors[0] and "model01_gain1.00" in out.errors[0], out.errors
     assert not (tmp_path / "out" / "infeasible").exists()
+
+
+def test_the_nss_v1_start_is_feasible_and_below_the_published_rdob():
+    """problems/nss_v1_feedback.toml's start (the point COBYLA starts from, no harmonic
+    modelled yet) on the 30 Ver.1 cases: |GM| >= 4 dB and |PM| >= 30 deg at every crossing
+    of the three loops, every closed loop stable by its eigenvalues (RDOB comb included,
+    validation.stability), and a predicted nominal PES3σ at least 10 % below Chen &
+    Tomizuka's 9.30 %TP (the run's simulated figure is README's)."""
+    b = check_problem(ROOT / "problems" / "nss_v1_feedback.toml")
+    fb = b.problem.feedback
+    spec = TuningSpec((), (), (), MarginRequirement(fb.gain_margin_db, fb.phase_margin_deg),
+                      b.problem.validation.stroke_limit_track)
+    pt = evaluate(start_weights(b), prediction_data(b), spec)
+    assert pt.feasible, pt.constraints
+    assert not pt.margins.violations(spec.requirement)
+    assert len(pt.margins.cases) == 30
+    assert pt.pes_3sigma_pct(0) <= 0.9 * 9.30
+    for case in b.cases[::7]:
+        assert case_stability(pt.design, case, b.dt).stable, case.label

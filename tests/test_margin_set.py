@@ -17,6 +17,7 @@ from dualservo.design.margin_set import (
     MarginRequirement,
     controller_responses,
     margin_set,
+    plant_set_responses,
     siso_response,
     zoh_response,
 )
@@ -100,6 +101,35 @@ def test_loop_gain_is_a_scalar_on_the_response(seed_set):
     p = b.cases[0].vcm
     assert np.allclose(zoh_response(replace(p, loop_gain=1.1), b.dt)(f), 1.1 * zoh_response(p, b.dt)(f),
                        rtol=1e-14, atol=0)
+
+
+def test_memoised_responses_are_those_computed_afresh(seed_set):
+    """The memos of a grid asked again (plants, their responses, the RDOB terms) give what
+    a fresh computation gives, a grid of the same size but other values is not taken for
+    the one memoised, and the memoised arrays cannot be written."""
+    import dualservo.design.margin_set as ms
+
+    b, d = seed_set
+    cases = b.cases[::9]
+    f = np.linspace(5.0, 13000.0, 700)
+    first = plant_set_responses(d, cases, b.dt, f)
+    again = plant_set_responses(d, cases, b.dt, f.copy())
+    other = plant_set_responses(d, cases, b.dt, f + 1.0)
+    saved = (ms._on_grid, ms.zoh_response)
+    try:
+        ms._on_grid = lambda obj, tag, f, compute: compute()
+        ms.zoh_response = ms._zoh_response
+        fresh = plant_set_responses(d, cases, b.dt, f)
+        fresh_other = plant_set_responses(d, cases, b.dt, f + 1.0)
+    finally:
+        ms._on_grid, ms.zoh_response = saved
+    assert np.array_equal(first.sensitivity, fresh.sensitivity)
+    assert np.array_equal(again.sensitivity, fresh.sensitivity)
+    assert np.array_equal(other.sensitivity, fresh_other.sensitivity)
+    assert not np.array_equal(other.sensitivity, first.sensitivity)
+    memoised = ms._plant_on_grid(cases[0].vcm, b.dt, f)
+    with pytest.raises(ValueError):
+        memoised[0] = 0.0
 
 
 def test_siso_response_on_controllers_and_a_jordan_block(seed_set):
