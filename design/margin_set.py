@@ -479,7 +479,9 @@ class ControllerResponses:
             f: np.ndarray) -> np.ndarray:
         if dob is None or inverse is None:
             return c0
-        q, inv = _on_grid(dob, "q, inverse", f, lambda: (dob.q_filter.response(f, self.dt), inverse(f)))  # type: ignore[misc]
+        terms: tuple[np.ndarray, np.ndarray] = _on_grid(  # type: ignore[assignment]
+            dob, "q, inverse", f, lambda: (dob.q_filter.response(f, self.dt), inverse(f)))
+        q, inv = terms
         zm = np.exp(-2j * np.pi * f * self.dt * dob.rel_degree)
         return equivalent_controller_response(c0, q, inv, zm)
 

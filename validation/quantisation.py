@@ -113,7 +113,7 @@ class _BlockResponses:
             self._store[k] = np.array(blk.comb_loop_gain(self.f, self.dt, fmt, form))
         return float(self._store[k])
 
-    def bare(self, design: DualStageDesign, prefix: str) -> np.ndarray:
+    def bare(self, design: DualStageDesign, prefix: Literal["vcm", "pzt"]) -> np.ndarray:
         """A design's bare controller ``prefix`` on ``f`` (in double: no variant changes
         it), once per design; a state space of some fifty states (the MIMO LQG's loops,
         exported as ss) costs 0.1 s a grid."""
