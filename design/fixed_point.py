@@ -651,6 +651,34 @@ def _ss_zpk(A, B, C, D) -> tuple[np.ndarray, np.ndarray, float, int]:
     return np.concatenate([zeros, np.zeros(r)]), poles, k, r
 
 
+def _ss_zpk_eig(A, B, C, D, dt: float) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """:func:`_ss_zpk` without the polynomials: the poles the eigenvalues of ``A``, the
+    zeros the finite generalised eigenvalues of the Rosenbrock pencil
+    ``([[A, B], [C, D]], [[I, 0], [0, 0]])``, the gain the least-squares fit of the
+    response on a grid. For the systems whose transfer-function coefficients lose the
+    roots (the fifty-state MIMO LQG loops of design.feedback, poles clustered at
+    ``z = 1``), where scipy's ``ss2zpk`` (through ``ss2tf``) does."""
+    A = np.asarray(A, float).reshape(len(A), -1)
+    B, C, D = (np.asarray(m, float) for m in (B, C, D))
+    n = A.shape[0]
+    poles = np.linalg.eigvals(A)
+    M = np.block([[A, B.reshape(n, 1)], [C.reshape(1, n), D.reshape(1, 1)]])
+    N = scipy.linalg.block_diag(np.eye(n), np.zeros((1, 1)))
+    alpha, beta = scipy.linalg.eig(M, N, right=False, homogeneous_eigvals=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gen = alpha / beta
+    zeros = gen[np.isfinite(gen) & (np.abs(beta) > 1e-12 * np.maximum(np.abs(alpha), 1e-300))]
+    zeros = np.where(np.abs(zeros.imag) <= 1e-12 * np.abs(zeros), zeros.real, zeros)
+    r = poles.size - zeros.size
+    zeros = np.concatenate([zeros, np.zeros(r)])
+    f = np.linspace(0.0, 0.5 / dt, 257)[1:-1]
+    zz = np.exp(2j * np.pi * f * dt)
+    shape = np.prod(zz[:, None] - zeros[None], axis=1) / np.prod(zz[:, None] - poles[None], axis=1) * zz ** (-r)
+    h = ss_response(A, B, C, D, f, dt)
+    k = float(np.real(np.vdot(shape, h) / np.vdot(shape, shape)))
+    return zeros, poles, k, r
+
+
 def doc_response(block: dict, f_hz: np.ndarray) -> np.ndarray:
     """A filters.json block's frequency response on ``f_hz`` [Hz], from its own realisation."""
     dt = float(block["sample_time_s"])
@@ -778,6 +806,14 @@ def _sos_block(name: str, block: dict) -> SosBlock:
         return SosBlock(name, gain, delay, sections, kind)
     if kind == "ss":
         z, p, k, extra = _ss_zpk(block["A"], block["B"], block["C"], block["D"])
+        if len(block["A"]):
+            dt = float(block["sample_time_s"])
+            grid = np.linspace(0.0, 0.5 / dt, 2049)[1:]
+            gain, sections = _zpk_sections(z, p, k)
+            ref = doc_response({**block, "delay_samples": 0}, grid)
+            got = gain * _sections_response(sections, delay_response(grid, dt, 1)) * delay_response(grid, dt, extra)
+            if not np.max(np.abs(got - ref)) < 0.1 * _CONVERSION_TOLERANCE * np.max(np.abs(ref)):
+                z, p, k, extra = _ss_zpk_eig(block["A"], block["B"], block["C"], block["D"], dt)
     elif kind == "tf":
         z, p, k, extra = _tf_zpk(block["num"], block["den"])
     elif kind == "fir":
