@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.io
+import scipy.linalg
 import scipy.signal as sig
 
 from dualservo.design import cmsis
@@ -460,3 +461,40 @@ def test_rdob_with_its_own_numerator_is_exported_by_structure(built, n0):
     f = np.linspace(1.0, 0.5 / built.dt, 2001)
     err = np.max(np.abs(q.response(f, built.dt) - dob.q_filter.response(f, built.dt)))
     assert err < 1e-9, f"structure differs from RdobQ.response by {err:.2e}"
+
+
+def test_a_high_order_ss_block_is_converted_from_its_eigenvalues():
+    """A 40-state block with its poles clustered near z = 1 (as the MIMO LQG's loops):
+    scipy's ss2zpk, through ss2tf's polynomials, loses its roots; the sections come from
+    the eigenvalues and the Rosenbrock pencil's zeros instead and reproduce the block to
+    the export's 1e-6, by an independent response (python-control)."""
+    import control
+
+    from dualservo.design.fixed_point import (
+        _sections_response,
+        _ss_zpk,
+        _zpk_sections,
+        delay_response,
+        doc_response,
+    )
+
+    dt = 1 / 26400
+    rng = np.random.default_rng(3)
+    blocks = []
+    for i in range(20):
+        r, th = 0.9995 - 0.002 * i, 2 * np.pi * (30.0 + 40.0 * i) * dt
+        blocks.append(r * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]))
+    A = scipy.linalg.block_diag(*blocks)
+    B, C = rng.standard_normal((40, 1)), rng.standard_normal((1, 40))
+    block = {"realisation": "ss", "A": A.tolist(), "B": B.tolist(), "C": C.tolist(), "D": [[0.5]],
+             "delay_samples": 0, "sample_time_s": dt}
+    f = np.linspace(0.0, 0.5 / dt, 2049)[1:]
+    ref = control.ss(A, B, C, [[0.5]], dt)(np.exp(2j * np.pi * f * dt))
+    assert np.allclose(doc_response(block, f), ref, rtol=1e-9, atol=0)
+    z, p, k, extra = _ss_zpk(A, B, C, [[0.5]])
+    gain, sections = _zpk_sections(z, p, k)
+    old = gain * _sections_response(sections, delay_response(f, dt, 1)) * delay_response(f, dt, extra)
+    assert np.max(np.abs(old - ref)) > 1e-6 * np.max(np.abs(ref))  # the polynomial route fails here
+    doc = {"schema": 1, "sample_time_s": dt, "candidates": {"c": {"vcm_controller": block}}}
+    blk = firmware_blocks(doc)[0]["c"]["vcm_controller"]
+    assert np.max(np.abs(blk.response(f, dt) - ref)) < 1e-6 * np.max(np.abs(ref))
