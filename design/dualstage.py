@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal, TypeAlias
+from typing import Literal, Protocol, TypeAlias
 
 import control
 import numpy as np
@@ -21,9 +21,6 @@ from dualservo.design.lqg_ltr import LtrDesign
 from dualservo.design.lti import close_plant, freqresp, gain, series
 from dualservo.design.margins import Margins, margin_grid, margins
 from dualservo.design.rdob import DisturbanceObserver
-
-if TYPE_CHECKING:
-    from dualservo.design.feedback import DecoupledController
 
 __all__ = ["LoopController", "FeedbackController", "DualStageDesign", "CLOSED_LOOP_INPUTS", "CLOSED_LOOP_OUTPUTS"]
 
@@ -52,9 +49,22 @@ class LoopController:
         return series(*blocks, gain(self.loop_gain, dt))
 
 
-FeedbackController: TypeAlias = "LoopController | GivenController | DecoupledController"
+class RealisedController(Protocol):
+    """A loop's controller given by its realisation: one loop of the MIMO LQG
+    (:class:`design.feedback.DecoupledController`; :mod:`design.feedback` builds on this
+    module, which therefore names only what it uses of it)."""
+
+    @property
+    def export_note(self) -> str: ...
+
+    def ss(self) -> control.StateSpace: ...
+
+    def response_evaluator(self) -> Callable[[np.ndarray], np.ndarray]: ...
+
+
+FeedbackController: TypeAlias = "LoopController | GivenController | RealisedController"
 """A loop's feedback controller: the LQG/LTR recipe's, one the user gave, or one loop of
-the MIMO LQG (:mod:`design.feedback`, which builds on this module, hence the name only)."""
+the MIMO LQG (:class:`RealisedController`)."""
 
 
 @dataclass(frozen=True)
