@@ -65,6 +65,10 @@ class RealisedController(Protocol):
         """The controller from its loop's error to its actuator's input."""
         ...
 
+    def response_evaluator(self) -> Callable[[np.ndarray], np.ndarray]:
+        """``f_hz -> C(e^{j 2 pi f T})``, in closed form."""
+        ...
+
 
 FeedbackController = LoopController | GivenController | RealisedController
 """A loop's feedback controller: the LQG/LTR recipe's, one the user gave, or one known

@@ -11,9 +11,10 @@ into ``error: FILE: KEY: reason``, and the result record.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from dualservo.build import Built
 from dualservo.design.dualstage import DualStageDesign
@@ -35,13 +36,13 @@ from dualservo.design.margin_set import MarginRequirement, margin_set
 from dualservo.design.plants import discretize
 from dualservo.problem import ProblemError
 from dualservo.studies import KindResult, judge_candidates, simulated_result
-from dualservo.validation.bounds import benchmark_generalized_plant, nrro_h2_limit
+from dualservo.validation.bounds import NrroH2Limit, benchmark_generalized_plant, nrro_h2_limit
 from dualservo.validation.cache import RunCache
 from dualservo.validation.judge import published_comparison, summary_rows
 from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 from dualservo.validation.study_report import render_validation_report
 
-__all__ = ["run_feedback", "start_weights", "prediction_data"]
+__all__ = ["FeedbackDesign", "design_feedback", "run_feedback", "start_weights", "prediction_data"]
 
 
 def start_weights(built: Built) -> LqgWeights:
@@ -87,10 +88,52 @@ def _infeasible(path: str, key: str, pt: Point, spec: TuningSpec, what: str) -> 
     return ProblemError(path, [(key, f"{what}: no point met every constraint: " + "; ".join(parts))])
 
 
-def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
-                 cache: RunCache | None = None) -> KindResult:
-    """Kind ``feedback``: the MIMO LQG designed (and its weights optimised), reduced,
-    and every candidate judged on the plant set.
+@dataclass(frozen=True)
+class FeedbackDesign:
+    """What :func:`design_feedback` found: the optimisation at full order and at the
+    firmware order, the designs of the problem's candidates and the records around them.
+
+    Attributes
+    ----------
+    data : PredictionData
+        The plant set and disturbance model judged (the modelled harmonics included).
+    spec : TuningSpec
+    h2 : NrroH2Limit
+        The nominal plant's H2 limit.
+    best : Point
+        The full-order optimum (or the start, nothing optimised).
+    result, reduced_result : TuningResult or None
+        The optimisations (None: nothing optimised, or no firmware order).
+    reduced : Point or None
+        The firmware-order optimum.
+    reductions : list of dict
+        The full-order optimum reduced to each of ``reduction_orders``.
+    modelled : (n_k,) ndarray
+        Indices of the harmonics the Kalman filter models.
+    designs : dict of str to DualStageDesign
+        Every candidate's design.
+    """
+
+    data: PredictionData
+    spec: TuningSpec
+    h2: NrroH2Limit
+    best: Point
+    result: TuningResult | None
+    reduced: Point | None
+    reduced_result: TuningResult | None
+    reductions: list[dict]
+    modelled: np.ndarray
+    designs: dict[str, DualStageDesign]
+
+
+def design_feedback(built: Built, path: str, timings: dict) -> FeedbackDesign:
+    """Kind ``feedback``'s design: the MIMO LQG's weights optimised over the plant set,
+    its reductions, and the firmware-order controller optimised at its order; every
+    candidate's design. ``timings`` gets ``tuning``, ``reduction`` and ``design`` [s].
+
+    Runs on one BLAS thread: its matrices are 2x2 to ~150x150, on which a second thread
+    on a shared machine only waits (redesign_feedback's design: 21 s against 45 s,
+    measured back to back at load 3).
 
     Raises
     ------
@@ -103,51 +146,52 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     fb = p.feedback
     assert fb is not None
     t0 = time.perf_counter()
-    try:
-        start = start_weights(built)
-        data = prediction_data(built)
-        model = built.disturbances
-        assert model is not None
-        h2 = nrro_h2_limit(discretize(built.vcm_plant, built.dt), discretize(built.pzt_plant, built.dt), model)
-        spec = TuningSpec(tuple(fb.optimise), tuple(fb.lower), tuple(fb.upper),
-                          MarginRequirement(fb.gain_margin_db, fb.phase_margin_deg),
-                          p.validation.stroke_limit_track, fb.objective, fb.max_evaluations, fb.step)
-        modelled = np.zeros(0, int)
-        if fb.model_harmonics:
-            first = evaluate(start, data, spec)
-            modelled = residual_harmonics(first.design, data, fb.model_harmonics)
-            data = replace(data, design_plant=with_harmonics(
-                data.design_plant, data.harmonics_hz[modelled], data.rro_power[modelled], built.dt,
-                bandwidth_hz=fb.harmonic_bandwidth_hz), _cache={})
-        result: TuningResult | None = None
-        if fb.optimise:
-            result = tune(start, data, spec)
-            best = result.best
-        else:
-            best = evaluate(start, data, spec)
-        if not best.feasible:
-            raise _infeasible(path, "feedback.optimise" if fb.optimise else "feedback", best, spec,
-                              f"{result.evaluations} points evaluated" if result is not None else "the start")
-        timings["tuning"] = time.perf_counter() - t0
-        t = time.perf_counter()
-        reductions = [_reduction(best, data, spec, order) for order in fb.reduction_orders]
-        reduced_result: TuningResult | None = None
-        reduced: Point | None = None
-        if fb.firmware_order is not None:
-            # the implementable controller optimised at its own order, from the full order's optimum
-            rspec = replace(spec, order=fb.firmware_order, max_evaluations=fb.reduced_max_evaluations,
-                            step=spec.step / 3)
+    with threadpool_limits(1, user_api="blas"):
+        try:
+            start = start_weights(built)
+            data = prediction_data(built)
+            model = built.disturbances
+            assert model is not None
+            h2 = nrro_h2_limit(discretize(built.vcm_plant, built.dt), discretize(built.pzt_plant, built.dt), model)
+            spec = TuningSpec(tuple(fb.optimise), tuple(fb.lower), tuple(fb.upper),
+                              MarginRequirement(fb.gain_margin_db, fb.phase_margin_deg),
+                              p.validation.stroke_limit_track, fb.objective, fb.max_evaluations, fb.step)
+            modelled = np.zeros(0, int)
+            if fb.model_harmonics:
+                first = evaluate(start, data, spec)
+                modelled = residual_harmonics(first.design, data, fb.model_harmonics)
+                data = replace(data, design_plant=with_harmonics(
+                    data.design_plant, data.harmonics_hz[modelled], data.rro_power[modelled], built.dt,
+                    bandwidth_hz=fb.harmonic_bandwidth_hz), _cache={})
+            result: TuningResult | None = None
             if fb.optimise:
-                reduced_result = tune(best.weights, data, rspec)
-                reduced = reduced_result.best
+                result = tune(start, data, spec)
+                best = result.best
             else:
-                reduced = evaluate(best.weights, data, rspec)
-            if not reduced.feasible:
-                raise _infeasible(path, "feedback.firmware_order", reduced, rspec,
-                                  f"at order {fb.firmware_order}")
-        timings["reduction"] = time.perf_counter() - t
-    except DesignError as exc:
-        raise _error(path, exc) from None
+                best = evaluate(start, data, spec)
+            if not best.feasible:
+                raise _infeasible(path, "feedback.optimise" if fb.optimise else "feedback", best, spec,
+                                  f"{result.evaluations} points evaluated" if result is not None else "the start")
+            timings["tuning"] = time.perf_counter() - t0
+            t = time.perf_counter()
+            reductions = [_reduction(best, data, spec, order) for order in fb.reduction_orders]
+            reduced_result: TuningResult | None = None
+            reduced: Point | None = None
+            if fb.firmware_order is not None:
+                # the implementable controller optimised at its own order, from the full order's optimum
+                rspec = replace(spec, order=fb.firmware_order, max_evaluations=fb.reduced_max_evaluations,
+                                step=spec.step / 3)
+                if fb.optimise:
+                    reduced_result = tune(best.weights, data, rspec)
+                    reduced = reduced_result.best
+                else:
+                    reduced = evaluate(best.weights, data, rspec)
+                if not reduced.feasible:
+                    raise _infeasible(path, "feedback.firmware_order", reduced, rspec,
+                                      f"at order {fb.firmware_order}")
+            timings["reduction"] = time.perf_counter() - t
+        except DesignError as exc:
+            raise _error(path, exc) from None
     designs: dict[str, DualStageDesign] = {}
     for c in p.candidates:
         if c.source == "feedback":
@@ -158,6 +202,26 @@ def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         else:
             designs[c.name] = built.candidates[c.name]
     timings["design"] = time.perf_counter() - t0
+    return FeedbackDesign(data, spec, h2, best, result, reduced, reduced_result, reductions, modelled, designs)
+
+
+def run_feedback(built: Built, path: str, timings: dict, *, jobs: int = 1, progress: bool = False,
+                 cache: RunCache | None = None) -> KindResult:
+    """Kind ``feedback``: :func:`design_feedback`, then every candidate judged on the
+    plant set.
+
+    Raises
+    ------
+    ProblemError
+        As :func:`design_feedback`.
+    """
+    p = built.problem
+    fb = p.feedback
+    assert fb is not None
+    fd = design_feedback(built, path, timings)
+    data, h2, best, result = fd.data, fd.h2, fd.best, fd.result
+    reduced, reduced_result, reductions, modelled, designs = (fd.reduced, fd.reduced_result, fd.reductions,
+                                                               fd.modelled, fd.designs)
     judged = judge_candidates(built, designs, timings, jobs=jobs, progress=progress, cache=cache)
     for cand in judged.candidates:
         nrpe = cand["metrics"]["nrpe_3sigma_pct"]
