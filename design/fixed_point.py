@@ -31,11 +31,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
+import control
 import numpy as np
 import scipy.signal as sig
 from numpy.typing import ArrayLike
 
 from dualservo.design.errors import FirmwareError
+from dualservo.design.lti import freqresp
 from dualservo.design.margins import margin_grid
 
 __all__ = [
@@ -365,8 +367,9 @@ def doc_response(block: dict, f_hz: np.ndarray) -> np.ndarray:
 def ss_response(
     A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, f_hz: ArrayLike, dt: float
 ) -> np.ndarray:
-    """``C (zI - A)^-1 B + D`` of a small SISO block by batched solves (cheaper than
-    python-control for the single frequencies a margin refinement asks for).
+    """``C (zI - A)^-1 B + D`` of a SISO block: by batched solves for the few frequencies
+    of a margin refinement (cheaper than python-control there), by python-control for
+    more than 64.
 
     Parameters
     ----------
@@ -388,6 +391,11 @@ def ss_response(
         return np.full(f.shape, d, complex)
     n = A.shape[0]
     B, C = np.asarray(B, float).reshape(n, 1), np.asarray(C, float).reshape(1, n)
+    if f.size > 64:
+        # many frequencies: python-control's (slycot tb05ad: A to Hessenberg form once,
+        # then a compiled solve a frequency). The batched n x n solves below of a lifted
+        # 56-state plant on a 25 000-point grid took 1.2 GB and seconds a call.
+        return freqresp(control.ss(A, B, C, np.array([[d]]), dt), f)
     z = np.exp(2j * np.pi * f * dt)
     x = np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (f.size, n, 1)))
     return (C @ x)[:, 0, 0] + d
@@ -476,12 +484,14 @@ def response_errors(
     """How far the ``fmt`` coefficients take a block from its filters.json response on
     ``f_hz`` [Hz]: ``max |H_q/H - 1|`` and where, and ``max |H_q - H| / max |H|``."""
     h, hq = doc_response(block, f_hz), blk.response(f_hz, float(block["sample_time_s"]), fmt)
-    rel = np.abs(hq / h - 1)
+    # a zero block (the parallel structure's P_m_hat) quantised to zero has no error
+    rel = np.abs(np.divide(hq, h, out=np.ones(h.shape, complex), where=(h != 0) | (hq != 0)) - 1)
     i = int(np.argmax(rel))
+    peak = float(np.max(np.abs(h)))
     return {
         "max_rel_response_error": float(rel[i]),
         "at_hz": float(f_hz[i]),
-        "max_error_rel_peak": float(np.max(np.abs(hq - h)) / np.max(np.abs(h))),
+        "max_error_rel_peak": float(np.max(np.abs(hq - h))) / peak if peak > 0 else 0.0,
     }
 
 

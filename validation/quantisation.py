@@ -55,9 +55,9 @@ class _Quantised:
     def ratio(self, name: str, f: np.ndarray) -> np.ndarray:
         if name not in self.names or name not in self.fw:
             return np.ones(f.shape, complex)
-        return self.fw[name].response(f, self.design.dt, self.fmt) / doc_response(
-            self.docs[name], f
-        )
+        hq, h = self.fw[name].response(f, self.design.dt, self.fmt), doc_response(self.docs[name], f)
+        # a block that is zero (the parallel structure's P_m_hat) stays zero: ratio 1
+        return np.divide(hq, h, out=np.ones(f.shape, complex), where=(h != 0) | (hq != 0))
 
     def change(self, name: str, f: np.ndarray) -> np.ndarray:
         if name not in self.names or name not in self.fw:
