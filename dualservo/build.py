@@ -55,6 +55,8 @@ from dualservo.problem import (
     VariationSpec,
 )
 from dualservo.validation.disturbances import DisturbanceModel
+from dualservo.validation.metrics import SUBSTEP_KEYS
+from dualservo.validation.sampled_data import SampledDataModel
 
 __all__ = ["Built", "build"]
 
@@ -67,7 +69,8 @@ class Built:
     and ``vcm_zoh``, ``pzt_zoh`` their exact ZOH discretisations at ``dt``
     (:func:`design.plants.discretize`); ``vcm_nominal``, ``pzt_nominal`` the design
     models of eq. (3)-(5). ``disturbances``: what a run simulates, the drive's
-    ``[disturbances]`` with the ``[validation]`` choices (None without ``[validation]``).
+    ``[disturbances]`` with the ``[validation]`` choices (None without ``[validation]``),
+    or the sampled-data protocol of ``[disturbances.subsampled]``.
     """
 
     problem: Problem
@@ -84,7 +87,7 @@ class Built:
     pzt_dob: DisturbanceObserver | None
     candidates: dict[str, DualStageDesign]
     cases: tuple[PlantCase, ...]
-    disturbances: DisturbanceModel | None = None
+    disturbances: DisturbanceModel | SampledDataModel | None = None
 
     @property
     def baseline_name(self) -> str:
@@ -404,6 +407,15 @@ def _build(problem: Problem) -> Built:
         raise ProblemError("", [("redesign.worst_plants", f"{r.worst_plants} plants asked for, the plant set has "
                                  f"{len(cases)}")])
     disturbances = problem_disturbances(problem)
+    errors = []
+    for i, fig in enumerate(problem.published):
+        if fig.case is not None and fig.case > len(cases):
+            errors.append((f"published[{i}].case", f"case {fig.case} of a plant set of {len(cases)} cases"))
+        if fig.metric in SUBSTEP_KEYS and not isinstance(disturbances, SampledDataModel):
+            errors.append((f"published[{i}].metric", f"{fig.metric} is a figure of the sampled-data protocol "
+                           "([disturbances.subsampled]); this problem is judged at the PES rate"))
+    if errors:
+        raise ProblemError("", errors)
     return Built(
         problem, dt, vcm_plant, pzt_plant, vcm_zoh, pzt_zoh, vcm_nominal, pzt_nominal, vcm_controller,
         pzt_controller, vcm_dob, pzt_dob, candidates, cases, disturbances,

@@ -71,10 +71,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _print_summary(rows) -> None:
     head = ("problem", "candidate", "PES3s worst [%TP]", "RPEpp worst [%TP]", "stroke peak [%TP]", "constraints")
+    sampled = any("head_position_3sigma_pct" in s for _, s in rows)  # the IEEJ protocol's figure of merit
+    if sampled:
+        head = (*head[:2], "head 3s worst [%TP]", *head[2:])
     lines = [head]
     for prob, s in rows:
-        lines.append((prob, s["candidate"], _f(s.get("pes_3sigma_pct")), _f(s.get("rpe_pp_pct")),
-                      _f(s.get("pzt_stroke_peak_pct")), "held" if s.get("constraints_held") else "NOT held"))
+        figures = [_f(s.get("pes_3sigma_pct")), _f(s.get("rpe_pp_pct")), _f(s.get("pzt_stroke_peak_pct"))]
+        if sampled:
+            figures.insert(0, _f(s.get("head_position_3sigma_pct")))
+        lines.append((prob, s["candidate"], *figures, "held" if s.get("constraints_held") else "NOT held"))
     widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
     for r in lines:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths)))

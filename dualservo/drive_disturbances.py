@@ -13,11 +13,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from pydantic import ValidationError
 
 from dualservo.datafiles import read_sequence
-from dualservo.disturbance_spec import DisturbancesSpec, ForceShapedSpec, PositionNoiseSpec, PositionShapedSpec
-from dualservo.problem import Problem, ProblemError, read_problem_data
+from dualservo.disturbance_spec import (
+    DisturbancesSpec,
+    ForceShapedSpec,
+    PositionNoiseSpec,
+    PositionShapedSpec,
+    SectionSpec,
+    SubsampledSpec,
+)
+from dualservo.problem import MAX_SIMULATED_SAMPLES, Problem, ProblemError, read_problem_data
 from dualservo.validation.disturbances import (
     DisturbanceModel,
     FilteredNoise,
@@ -27,6 +35,7 @@ from dualservo.validation.disturbances import (
     Rro,
     ShapedNoise,
 )
+from dualservo.validation.sampled_data import SampledDataModel, SubsampledNoise, SubsampledSource
 from dualservo.validation.study import disturbance_model
 
 __all__ = [
@@ -99,9 +108,66 @@ def _position_noise(spec: PositionNoiseSpec | None, key: str, pitch: float, dt: 
     return Noise(spec.sigma(pitch), parts)
 
 
+def _polynomial(sections: list[SectionSpec]) -> np.ndarray:
+    """``prod (s + w)`` and ``(s^2 + 2 zeta w s + w^2)``, ``w = 2 pi f``, descending powers of s."""
+    p = np.array([1.0])
+    for sec in sections:
+        w = 2 * np.pi * sec.freq_hz
+        p = np.polymul(p, [1.0, w] if sec.damping is None else [1.0, 2 * sec.damping * w, w * w])
+    return p
+
+
+def _sampled_data(spec: DisturbancesSpec, sub: SubsampledSpec, *, sectors: int, dt: float, pitch: float, key: str,
+                  errors: list[tuple[str, str]]) -> SampledDataModel | None:
+    """``[disturbances.subsampled]`` (and the RRO at the PES) as a :class:`SampledDataModel`
+    [track at the head position]; every other source is refused (the protocol has no
+    PES-rate sources)."""
+    for name in ("sensor_noise", "force", "windage"):
+        if getattr(spec, name) is not None:
+            errors.append((f"{key}.{name}", "a drive with [disturbances.subsampled] gives its sources there; a "
+                           "PES-rate source is not simulated with them"))
+    if spec.flutter:
+        errors.append((f"{key}.flutter", "a drive with [disturbances.subsampled] gives its sources there (flutter "
+                       "as a head-position source)"))
+    sequence: tuple[float, ...] = ()
+    if spec.rro is not None:
+        r = spec.rro
+        if r.at != "pes":
+            errors.append((f"{key}.rro.at", "with [disturbances.subsampled] the RRO is given at the PES (at = 'pes'): "
+                           "a sequence has one value a PES sample, not one a sub-step"))
+        if r.harmonics:
+            errors.append((f"{key}.rro.harmonics", "with [disturbances.subsampled] the RRO is a sequence file only"))
+        if r.sequence_file is not None:
+            try:
+                values = read_sequence(r.sequence_file)
+            except ValueError as exc:
+                errors.append((f"{key}.rro.sequence_file", str(exc)))
+            else:
+                sequence = tuple(values / pitch) if r.sequence_unit == "nm" else tuple(values)
+    sources = []
+    for i, src in enumerate(sub.sources):
+        scale = 1.0 / (pitch * 1e-9) if src.at == "head_position_m" else 1.0  # m to track
+        try:
+            noise = SubsampledNoise(tuple(src.gain * scale * _polynomial(src.numerator)),
+                                    tuple(_polynomial(src.denominator)), src.seed, src.feedthrough)
+        except ValueError as exc:
+            errors.append((f"{key}.subsampled.sources[{i}]", str(exc)))
+            continue
+        sources.append(SubsampledSource(src.name, "vcm_input" if src.at == "vcm_input" else "head_position", noise))
+    model = SampledDataModel(tuple(sources), sub.steps_per_sample, sub.duration_s, sub.transient_s,
+                             sub.window_revolutions, sequence)
+    for field, reason in model.timing_errors(dt, sectors, max_steps=MAX_SIMULATED_SAMPLES):
+        errors.append((f"{key}.rro.sequence_file" if field == "pes_sequence_track" else f"{key}.subsampled.{field}",
+                       reason))
+    return model
+
+
 def drive_disturbances(spec: DisturbancesSpec, *, sectors: int, dt: float, track_pitch_nm: float,
-                       key: str = "disturbances") -> DisturbanceModel:
-    """A ``[disturbances]`` table as a :class:`DisturbanceModel` [track, A], every source on, seed 1.
+                       key: str = "disturbances") -> DisturbanceModel | SampledDataModel:
+    """A ``[disturbances]`` table as a :class:`DisturbanceModel` [track, A], every source
+    on, seed 1; with ``[disturbances.subsampled]``, a
+    :class:`~dualservo.validation.sampled_data.SampledDataModel` (the IEEJ 2022
+    benchmark's sources and protocol).
 
     Parameters
     ----------
@@ -122,15 +188,15 @@ def drive_disturbances(spec: DisturbancesSpec, *, sectors: int, dt: float, track
         Every error found, keyed below ``key`` (path left for the caller to set).
     """
     errors: list[tuple[str, str]] = []
-    # The PES-rate realisation cannot hold these; validation.sampled_data simulates them
-    # (benchmarks/ieej2022_example.py).
-    if spec.subsampled is not None:
-        errors.append((f"{key}.subsampled", "sources generated below the PES sample time are simulated by "
-                       "validation.sampled_data (benchmarks/ieej2022_example.py), not yet by a run"))
-    if spec.rro is not None and spec.rro.at == "pes":
-        errors.append((f"{key}.rro.at", "an RRO in the PES alone is simulated by validation.sampled_data "
-                       "(benchmarks/ieej2022_example.py), not yet by a run"))
     pitch = track_pitch_nm
+    if spec.subsampled is not None:
+        sampled = _sampled_data(spec, spec.subsampled, sectors=sectors, dt=dt, pitch=pitch, key=key, errors=errors)
+        if errors or sampled is None:
+            raise ProblemError("", errors)
+        return sampled
+    if spec.rro is not None and spec.rro.at == "pes":
+        errors.append((f"{key}.rro.at", "an RRO in the PES alone is simulated with the sources of "
+                       "[disturbances.subsampled] (the sampled-data protocol), not by a PES-rate run"))
     sensor = _position_noise(spec.sensor_noise, f"{key}.sensor_noise", pitch, dt, errors)
     windage = _position_noise(spec.windage, f"{key}.windage", pitch, dt, errors)
     force = Noise()
@@ -165,7 +231,7 @@ def drive_disturbances(spec: DisturbancesSpec, *, sectors: int, dt: float, track
     return DisturbanceModel(sensor_noise=sensor, force=force, flutter=flutter, windage=windage, rro=rro)
 
 
-def problem_disturbances(problem: Problem) -> DisturbanceModel | None:
+def problem_disturbances(problem: Problem) -> DisturbanceModel | SampledDataModel | None:
     """The disturbances a run of ``problem`` simulates: the drive's ``[disturbances]``
     (the NSS benchmark's when absent) with the ``[validation]`` section's sources, seed
     and scale factors; None for a problem without ``[validation]``. A ``[disturbances]``
@@ -191,5 +257,9 @@ def problem_disturbances(problem: Problem) -> DisturbanceModel | None:
             raise ProblemError("", [("disturbances", f"no [disturbances] given, and the default, the NSS benchmark's "
                                      f"({NSS_DISTURBANCES.name}), does not fit this drive: {reasons}; give the "
                                      "drive's [disturbances]")]) from None
-    return None if problem.validation is None else disturbance_model(problem.validation, drive)
+    if problem.validation is None:
+        return None
+    if isinstance(drive, SampledDataModel):
+        return drive  # the protocol's own seeds and length (problem.py refuses [validation]'s)
+    return disturbance_model(problem.validation, drive)
 

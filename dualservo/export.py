@@ -119,6 +119,16 @@ def filters_document(built: Built, extra: dict[str, dict] | None = None) -> dict
         if extra and name in extra:
             blocks.update(extra[name])
         doc["candidates"][name] = blocks
+    multirate = {}
+    for act, plant in (("vcm", built.vcm_plant), ("pzt", built.pzt_plant)):
+        m = getattr(plant, "multirate", None)
+        if m is not None and m.input_filter is not None:
+            multirate[act] = _ss_block(m.input_filter, input=f"u_{act[0]} held over T_s (interpolator: hold)",
+                                       note=f"the drive's multirate filter F_m{act[0]} at T_u = T_s/{m.ratio}: run "
+                                       f"{m.ratio} times a PES period on the held controller output, its output "
+                                       "held over T_u into the actuator (plant.*.multirate_filter)")
+    if multirate:  # the drive's, common to every candidate
+        doc["multirate_filters"] = multirate
     return doc
 
 

@@ -17,7 +17,7 @@ from dualservo.problem import ProblemError, load_problem, read_problem_data
 from dualservo.redesign import run_redesign
 from dualservo.reuse import MARKER, inputs_digest, marker_bytes, reusable
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
-from dualservo.validation.disturbances import generate
+from dualservo.validation.disturbances import DisturbanceModel, generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
 from dualservo.validation.report import plotly_js_path
 
@@ -72,7 +72,7 @@ def check_problem(path: str | Path) -> Built:
     """
     built = build(load_problem(path), str(path))
     period = built.problem.timing.sectors
-    if built.disturbances is not None:
+    if isinstance(built.disturbances, DisturbanceModel):  # a sampled-data model was checked when built
         try:
             generate(built.disturbances, built.dt, 2 * period, period=period)
         except (ValueError, ArithmeticError) as exc:

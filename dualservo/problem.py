@@ -429,7 +429,8 @@ class ValidationSpec(_Strict):
     report_claims: bool = Field(
         False, description="check the seed report's section-5 claims (its own configurations only)"
     )
-    saturate: bool = Field(True, description="saturate the PZT drive at the stroke limit")
+    saturate: bool = Field(True, description="saturate the PZT drive at the stroke limit (a PES-rate run; the "
+                           "sampled-data protocol of [disturbances.subsampled] saturates nothing)")
     spectrum_max_hz: PositiveFloat = Field(2000.0, description="upper end of the PES spectra in the report [Hz]")
 
 
@@ -516,13 +517,18 @@ class PublishedFigure(_Strict):
 
     source: str = Field(description="the publication (authors, venue, year, table or figure)")
     configuration: str = Field(description="the published controller, in the publication's words")
-    metric: Literal["nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct"] = Field(
-        description="the metric, as result.json names it [%TP]"
+    metric: Literal["nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct", "head_position_3sigma_pct",
+                    "pzt_stroke_peak_nm"] = Field(
+        description="the metric, as result.json names it [%TP, or nm for _nm]; head_position_3sigma_pct and "
+        "pzt_stroke_peak_nm are the sampled-data protocol's ([disturbances.subsampled])"
     )
-    value: float = Field(description="the published value [%TP]")
+    value: float = Field(description="the published value [the metric's unit]")
     candidate: Annotated[str, Field(pattern=r"^[a-z0-9_]+$")] = Field(description="our candidate it compares with")
     where: Literal["nominal", "worst_case"] = Field(
-        "nominal", description="our figure on the nominal plant or the worst case"
+        "nominal", description="our figure on the nominal plant or the worst case (unless `case` is given)"
+    )
+    case: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="compare with our figure on this case of the plant set, 1-based in its order [-]"
     )
     differences: str = Field("", description="how the set-ups differ (controller rate, disturbances, protocol)")
 
@@ -743,7 +749,21 @@ def _semantic_checks(p: Problem) -> list[tuple[str, str]]:
         if spec is not None and spec.input_delay_s is not None and spec.input_delay_s / dt > MAX_INPUT_DELAY_SAMPLES:
             errors.append((f"{name}.input_delay_s", f"{spec.input_delay_s} s is {spec.input_delay_s / dt:.4g} samples "
                            f"of T = {dt:.6g} s; at most {MAX_INPUT_DELAY_SAMPLES} samples"))
-    if p.validation is not None:
+    sub = p.disturbances.subsampled if p.disturbances is not None else None
+    if sub is not None:
+        if sub.steps_per_sample % ratio:
+            errors.append(("disturbances.subsampled.steps_per_sample", f"{sub.steps_per_sample} sub-steps a PES "
+                           f"period do not hold the {ratio} control-input steps of timing.input_rate_ratio "
+                           f"(T_u = T_s/{ratio}): give a multiple of {ratio}"))
+        v = p.validation
+        for key in ("revolutions", "seed", "extra_seeds", "sources", "flutter_scale", "rro_scale"):
+            if v is not None and key in v.model_fields_set:
+                errors.append((f"validation.{key}", "set by [disturbances.subsampled] (its sources, seeds, "
+                               "duration and window): the sampled-data protocol has no PES-rate realisation"))
+        if v is not None and "saturate" in v.model_fields_set and v.saturate:
+            errors.append(("validation.saturate", "the sampled-data protocol ([disturbances.subsampled]) judges "
+                           "the PZT stroke against its limit and saturates nothing: remove saturate or set it false"))
+    if p.validation is not None and sub is None:
         n = p.validation.revolutions * p.timing.sectors
         if n > MAX_SIMULATED_SAMPLES:
             errors.append(("validation.revolutions", f"{p.validation.revolutions} revolutions of {p.timing.sectors} "

@@ -161,7 +161,7 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
         "limits": dict(problem_limits(p).items()),
     }
     nrpe = {c["name"]: c["metrics"]["nrpe_3sigma_pct"] for c in judged.candidates}
-    published = published_comparison(p.published, judged.candidates)
+    published = published_comparison(p.published, judged.candidates, judged.evals)
     sections = redesign_sections(data, settings, designs, base_name, bode, h2, record, nrpe)
     html_text = render_validation_report(
         p.title, p.description, judged.evals, base_name, constraints=judged.constraints,

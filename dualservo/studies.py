@@ -24,6 +24,7 @@ from dualservo.validation.judge import (
     published_comparison,
     summary_rows,
 )
+from dualservo.validation.sampled_data import SampledDataModel, protocol_record
 from dualservo.validation.seed_report import render_seed_report
 from dualservo.validation.seed_study import AsWritten, seed_study
 from dualservo.validation.study import CandidateEvaluation, evaluate_candidate, make_disturbances, seed_sweep_record
@@ -72,6 +73,7 @@ def judge_candidates(built: Built, designs: dict[str, DualStageDesign], timings:
         evals[c.name] = evaluate_candidate(
             c.name, designs[c.name], built.cases, dist, period=p.timing.sectors,
             stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate, jobs=jobs, cache=cache,
+            track_pitch_nm=p.drive.track_pitch_nm,
         )
     timings["validation"] = time.perf_counter() - t
     timings["simulation_only"] = sum(ev.sim_seconds for ev in evals.values())
@@ -90,6 +92,8 @@ def simulated_result(built: Built, designs: dict[str, DualStageDesign], judged: 
     spec = built.problem.validation
     result = {"candidates": judged.candidates, "plants": len(built.cases),
               "samples_simulated": sum(ev.samples for ev in judged.evals.values())}
+    if isinstance(built.disturbances, SampledDataModel):
+        result["protocol"] = protocol_record(built.disturbances, built.dt, built.problem.timing.sectors)
     if spec.extra_seeds:
         t = time.perf_counter()
         result["seed_sweep"] = {
@@ -107,7 +111,7 @@ def run_study(built: Built, path: str, timings: dict, *, jobs: int = 1, progress
     designs = dict(built.candidates)
     judged = judge_candidates(built, designs, timings, jobs=jobs, progress=progress, cache=cache)
     timings["design"] = timings["margins"]
-    published = published_comparison(p.published, judged.candidates)
+    published = published_comparison(p.published, judged.candidates, judged.evals)
     spec = p.validation
     html_text = render_validation_report(
         p.title, p.description, judged.evals, built.baseline_name, constraints=judged.constraints,

@@ -30,6 +30,7 @@ __all__ = [
     "bode_integral",
     "candidate_constraints",
     "candidate_record",
+    "case_metrics",
     "summary_rows",
     "published_comparison",
     "baseline_ratios",
@@ -160,10 +161,18 @@ def _metrics(m: PesMetrics | None) -> dict:
     return dict.fromkeys(METRIC_KEYS) if m is None else m.as_dict()
 
 
+def case_metrics(ev: CandidateEvaluation) -> list[dict]:
+    """Every case's metrics in plant-set order: ``case`` (1-based), ``label``, the
+    metrics (None where the case was not simulated: unstable or diverged)."""
+    return [{"case": i, "label": s.label, **_metrics(ev.metrics.get(s.label))}
+            for i, s in enumerate(ev.stability, start=1)]
+
+
 def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: LoopMargins,
                      constraints: list[dict]) -> dict:
-    """One candidate of result.json (schema 1) from its evaluation, margins and constraints."""
-    return {
+    """One candidate of result.json (schema 1) from its evaluation, margins and
+    constraints; a sampled-data evaluation adds every case's metrics (``case_metrics``)."""
+    record = {
         "name": name,
         "role": role,
         "closed_loop_stable": ev.stable,
@@ -174,28 +183,49 @@ def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: Loo
         "constraints": constraints,
         "unstable_cases": ev.unstable_cases,
     }
+    if ev.protocol == "sampled_data":
+        record["case_metrics"] = case_metrics(ev)
+    return record
 
 
-def published_comparison(published: Sequence, candidates: list[dict]) -> list[dict]:
+def published_comparison(published: Sequence, candidates: list[dict],
+                         evals: dict[str, CandidateEvaluation] | None = None) -> list[dict]:
     """Each published figure beside ours: ``published`` items have ``source``,
     ``configuration``, ``metric``, ``value``, ``candidate``, ``where`` (``"nominal"`` or
-    ``"worst_case"``) and ``differences``; ``ours`` is None where not measured."""
+    ``"worst_case"``), ``case`` (None, or a 1-based case of the plant set, read from
+    ``evals``) and ``differences``; ``ours`` is None where not measured."""
     by_name = {c["name"]: c for c in candidates}
     out = []
     for fig in published:
         c = by_name[fig.candidate]
-        ours = c["metrics" if fig.where == "nominal" else "worst_case"].get(fig.metric)
+        case = getattr(fig, "case", None)
+        if case is not None:
+            ev = (evals or {}).get(fig.candidate)
+            m = ev.metrics.get(ev.stability[case - 1].label) if ev is not None and case <= len(ev.stability) else None
+            ours = getattr(m, fig.metric, None)
+            where = f"case {case}"
+        else:
+            ours = c["metrics" if fig.where == "nominal" else "worst_case"].get(fig.metric)
+            where = fig.where
         out.append({"source": fig.source, "configuration": fig.configuration, "metric": fig.metric,
-                    "published": fig.value, "candidate": fig.candidate, "where": fig.where, "ours": ours,
+                    "published": fig.value, "candidate": fig.candidate, "where": where, "ours": ours,
                     "ratio": None if ours is None else ours / fig.value, "differences": fig.differences})
     return out
 
 
 def summary_rows(candidates: list[dict]) -> list[dict]:
-    """The CLI's summary table rows: each candidate's worst case and whether its constraints hold."""
-    return [{"candidate": c["name"], "pes_3sigma_pct": c["worst_case"]["pes_3sigma_pct"],
-             "rpe_pp_pct": c["worst_case"]["rpe_pp_pct"], "pzt_stroke_peak_pct": c["worst_case"]["pzt_stroke_peak_pct"],
-             "constraints_held": all(x["satisfied"] for x in c["constraints"])} for c in candidates]
+    """The CLI's summary table rows: each candidate's worst case and whether its constraints
+    hold; the sampled-data protocol's figure of merit too where it was measured."""
+    rows = []
+    for c in candidates:
+        w = c["worst_case"]
+        row = {"candidate": c["name"], "pes_3sigma_pct": w["pes_3sigma_pct"], "rpe_pp_pct": w["rpe_pp_pct"],
+               "pzt_stroke_peak_pct": w["pzt_stroke_peak_pct"],
+               "constraints_held": all(x["satisfied"] for x in c["constraints"])}
+        if "case_metrics" in c:
+            row["head_position_3sigma_pct"] = w.get("head_position_3sigma_pct")
+        rows.append(row)
+    return rows
 
 
 def baseline_ratios(candidates: list[dict], baseline: str, *, worst_pes_3sigma_ratio: float,

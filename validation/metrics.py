@@ -8,13 +8,14 @@ variance with ``R - 1`` in the denominator, as MATLAB's ``std``).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
 from dualservo.validation.engine import SimulationResult
 
-__all__ = ["PesMetrics", "case_metrics", "metrics_from_series", "worst_case", "METRIC_KEYS"]
+__all__ = ["PesMetrics", "SubstepMetrics", "case_metrics", "metrics_from_series", "worst_case", "METRIC_KEYS",
+           "SUBSTEP_KEYS"]
 
 METRIC_KEYS = (
     "nrpe_3sigma_pct", "rpe_pp_pct", "tpe_pp_pct", "pes_3sigma_pct",
@@ -37,6 +38,32 @@ class PesMetrics:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+SUBSTEP_KEYS = (
+    "head_position_3sigma_pct", "head_position_3sigma_nm", "pzt_stroke_peak_nm", "pzt_stroke_3sigma_nm",
+    "head_position_3sigma_pes_instants_pct", "pzt_stroke_peak_pes_instants_nm",
+)
+
+
+@dataclass(frozen=True)
+class SubstepMetrics(PesMetrics):
+    """The metrics of a case judged between PES samples (the IEEJ 2022 benchmark's
+    protocol, :data:`dualservo.validation.sampled_data.PROTOCOL`): the CONTRACT's keys,
+    the PZT ones over every sub-step, and the benchmark's figures.
+
+    ``head_position_3sigma_pct``, ``_nm``: 3 std of the head position over every
+    sub-step of the window (the benchmark's figure of merit); ``pzt_stroke_peak_nm``,
+    ``pzt_stroke_3sigma_nm``: the PZT figures in nm; ``*_pes_instants_*``: the same read
+    at the PES instants only.
+    """
+
+    head_position_3sigma_pct: float
+    head_position_3sigma_nm: float
+    pzt_stroke_peak_nm: float
+    pzt_stroke_3sigma_nm: float
+    head_position_3sigma_pes_instants_pct: float
+    pzt_stroke_peak_pes_instants_nm: float
 
 
 def case_metrics(sim: SimulationResult) -> list[PesMetrics]:
@@ -77,7 +104,9 @@ def metrics_from_series(pes: np.ndarray, pzt: np.ndarray, period: int, saturated
 
 
 def worst_case(metrics: list[PesMetrics]) -> PesMetrics:
-    """Element-wise worst (largest) over cases."""
-    d = {k: max(getattr(m, k) for m in metrics) for k in METRIC_KEYS}
+    """Element-wise worst (largest) over cases, of the type of the first (every
+    metric: larger is worse)."""
+    kind = type(metrics[0])
+    d = {f.name: max(getattr(m, f.name) for m in metrics) for f in fields(kind)}
     d["pzt_saturated_samples"] = int(d["pzt_saturated_samples"])
-    return PesMetrics(**d)
+    return kind(**d)

@@ -23,6 +23,13 @@ from dualservo.validation.cache import RunCache
 from dualservo.validation.disturbances import DisturbanceModel, Disturbances, FlutterMode, generate
 from dualservo.validation.engine import SimulationResult, simulate
 from dualservo.validation.metrics import PesMetrics, case_metrics, worst_case
+from dualservo.validation.sampled_data import (
+    SampledDataModel,
+    SubsampledDisturbances,
+    generate_subsampled,
+    simulate_subsampled,
+    substep_metrics,
+)
 from dualservo.validation.stability import CaseStability, stability_sweep
 
 __all__ = ["SHARD_CASES", "CandidateEvaluation", "disturbance_model", "evaluate_candidate", "make_disturbances",
@@ -60,6 +67,7 @@ class CandidateEvaluation:
     recorded: dict[str, np.ndarray] = field(default_factory=dict)
     sim_seconds: float = 0.0
     samples: int = 0
+    protocol: str = "pes_rate"  # or "sampled_data" (validation.sampled_data.PROTOCOL)
 
     @property
     def stable(self) -> bool:
@@ -209,7 +217,7 @@ def evaluate_candidate(
     name: str,
     design: DualStageDesign,
     cases: tuple[PlantCase, ...],
-    dist: Disturbances,
+    dist: Disturbances | SubsampledDisturbances,
     *,
     period: int,
     stroke_limit_track: float,
@@ -217,8 +225,13 @@ def evaluate_candidate(
     jobs: int = 1,
     cache: RunCache | None = None,
     shard_cases: int = SHARD_CASES,
+    track_pitch_nm: float | None = None,
 ) -> CandidateEvaluation:
-    """Stability on every case, then simulation of the stable ones.
+    """Stability on every case, then simulation of the stable ones: at the PES rate
+    (:class:`Disturbances`), or by the sampled-data protocol
+    (:class:`~dualservo.validation.sampled_data.SubsampledDisturbances`,
+    :func:`~dualservo.validation.sampled_data.simulate_subsampled`: nothing saturated,
+    figures between PES samples, ``track_pitch_nm`` for the nm figures).
 
     Parameters
     ----------
@@ -243,6 +256,8 @@ def evaluate_candidate(
     shard_cases : int
         Cases per simulation shard (:func:`simulate_in_shards`); the default keeps
         the problems in ``problems/`` one compiled call.
+    track_pitch_nm : float, optional
+        The drive's track pitch [nm], for the nm figures of a sampled-data evaluation.
     """
     dt = dist.dt
     stab = stability_sweep(design, cases, dt, jobs=jobs, cache=cache)
@@ -250,6 +265,11 @@ def evaluate_candidate(
     stable_cases = [c for c, s in zip(cases, stab) if s.stable]
     if not stable_cases:
         return ev
+    if isinstance(dist, SubsampledDisturbances):
+        if track_pitch_nm is None:
+            raise ValueError("a sampled-data evaluation needs the track pitch for its nm figures")
+        return _evaluate_subsampled(ev, design, cases, stable_cases, dist, period=period,
+                                    stroke_limit_track=stroke_limit_track, track_pitch_nm=track_pitch_nm)
     t = time.perf_counter()
     sim = simulate_in_shards(design, stable_cases, dist, period=period, stroke_limit_track=stroke_limit_track,
                              saturate=saturate, record=1, shard_cases=shard_cases, jobs=jobs)
@@ -274,15 +294,44 @@ def evaluate_candidate(
     return ev
 
 
+def _evaluate_subsampled(ev: CandidateEvaluation, design: DualStageDesign, cases: tuple[PlantCase, ...],
+                         stable_cases: list[PlantCase], dist: SubsampledDisturbances, *, period: int,
+                         stroke_limit_track: float, track_pitch_nm: float) -> CandidateEvaluation:
+    """:func:`evaluate_candidate`'s simulation by the sampled-data protocol."""
+    t = time.perf_counter()
+    runs = simulate_subsampled(design, stable_cases, dist, period=period, stroke_limit_track=stroke_limit_track)
+    ev.sim_seconds = time.perf_counter() - t
+    ev.samples = len(stable_cases) * dist.n
+    ev.protocol = "sampled_data"
+    for run in runs:
+        if run.diverged:
+            ev.stability = tuple(
+                CaseStability(s.label, float("inf"), s.states, "diverged in simulation") if s.label == run.label else s
+                for s in ev.stability)
+        else:
+            ev.metrics[run.label] = substep_metrics(run, track_pitch_nm)
+    if cases[0].label in ev.metrics:
+        ev.nominal = ev.metrics[cases[0].label]
+        ev.recorded = {k: v[None, :] for k, v in runs[0].recorded.items()}
+        ev.spectra = pes_spectra(runs[0].recorded["pes"], dist.dt, period)
+    if ev.metrics:
+        ev.worst = worst_case(list(ev.metrics.values()))
+    return ev
+
+
 def nominal_plants(cases: tuple[PlantCase, ...], dt: float):
     """Discrete nominal VCM and PZT plants (the first case)."""
     c = cases[0]
     return discretize(c.vcm, dt), (None if c.pzt is None else discretize(c.pzt, dt))
 
 
-def make_disturbances(model: DisturbanceModel, revolutions: int, dt: float, period: int) -> Disturbances:
+def make_disturbances(model: DisturbanceModel | SampledDataModel, revolutions: int, dt: float,
+                      period: int) -> Disturbances | SubsampledDisturbances:
     """One realisation of ``model`` over ``revolutions`` revolutions of ``period`` samples
-    at sample time ``dt`` [s]."""
+    at sample time ``dt`` [s]; a :class:`SampledDataModel` over its own protocol's
+    length (``revolutions`` unused)."""
+    if isinstance(model, SampledDataModel):
+        return generate_subsampled(model, dt, period)
     return generate(model, dt, revolutions * period, period=period)
 
 
@@ -291,7 +340,7 @@ def _seed_job(design: DualStageDesign, cases: tuple[PlantCase, ...], spec, model
     """One disturbance realisation on the given (stable) cases: worst metrics, and the
     nominal ones when ``cases[0]`` is the nominal plant."""
     with threadpool_limits(1):
-        dist = make_disturbances(replace(model, seed=seed), spec.revolutions, dt, period)
+        dist = generate(replace(model, seed=seed), dt, spec.revolutions * period, period=period)
         sim = simulate(design, list(cases), dist, period=period, stroke_limit_track=spec.stroke_limit_track,
                        saturate=spec.saturate, record=0, chunks=1)
     metrics = case_metrics(sim)

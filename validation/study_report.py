@@ -9,8 +9,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from dualservo.validation import plots
-from dualservo.validation.metrics import METRIC_KEYS
+from dualservo.validation.metrics import METRIC_KEYS, SUBSTEP_KEYS
 from dualservo.validation.report import Page
+from dualservo.validation.sampled_data import PROTOCOL
 from dualservo.validation.study import CandidateEvaluation
 
 __all__ = ["render_validation_report", "claims", "FIGURE_PAIRS"]
@@ -33,7 +34,14 @@ _LABELS = {
     "nrpe_3sigma_pct": "NRPE 3σ [%TP]", "rpe_pp_pct": "RPEpp [%TP]", "tpe_pp_pct": "TPEpp [%TP]",
     "pes_3sigma_pct": "PES 3σ [%TP]", "pzt_stroke_peak_pct": "PZT peak [%TP]",
     "pzt_stroke_3sigma_pct": "PZT 3σ [%TP]", "pzt_saturated_samples": "saturated samples",
+    "head_position_3sigma_pct": "head position 3σ [%TP]", "head_position_3sigma_nm": "head position 3σ [nm]",
+    "pzt_stroke_peak_nm": "PZT peak [nm]", "pzt_stroke_3sigma_nm": "PZT 3σ [nm]",
+    "head_position_3sigma_pes_instants_pct": "head position 3σ at the PES instants [%TP]",
+    "pzt_stroke_peak_pes_instants_nm": "PZT peak at the PES instants [nm]",
 }
+# the sampled-data protocol's columns: its figure of merit first
+_SAMPLED_KEYS = (*SUBSTEP_KEYS, "pes_3sigma_pct", "nrpe_3sigma_pct", "rpe_pp_pct", "pzt_stroke_peak_pct",
+                 "pzt_saturated_samples")
 
 
 def claims(evals: dict[str, CandidateEvaluation], baseline: str) -> list[tuple[str, bool | None, str]]:
@@ -65,12 +73,26 @@ def claims(evals: dict[str, CandidateEvaluation], baseline: str) -> list[tuple[s
     return out
 
 
-def _metric_rows(evals: dict[str, CandidateEvaluation], which: str) -> list[list]:
+def _metric_rows(evals: dict[str, CandidateEvaluation], which: str, keys: Sequence[str]) -> list[list]:
     rows = []
     for name, ev in evals.items():
         m = getattr(ev, which)
-        rows.append([name] + ([getattr(m, k) for k in METRIC_KEYS] if m is not None else ["-"] * len(METRIC_KEYS)))
+        rows.append([name] + ([getattr(m, k) for k in keys] if m is not None else ["-"] * len(keys)))
     return rows
+
+
+def _case_table(page: Page, evals: dict[str, CandidateEvaluation]) -> None:
+    """Every case of every candidate by the sampled-data protocol."""
+    page.heading("Every case by the benchmark's protocol")
+    keys = ("head_position_3sigma_pct", "head_position_3sigma_nm", "pzt_stroke_peak_nm",
+            "head_position_3sigma_pes_instants_pct", "pzt_stroke_peak_pes_instants_nm", "pes_3sigma_pct")
+    rows = []
+    for name, ev in evals.items():
+        for i, st in enumerate(ev.stability, start=1):
+            m = ev.metrics.get(st.label)
+            rows.append([name, i, st.label, st.spectral_radius]
+                        + ([getattr(m, k) for k in keys] if m is not None else ["-"] * len(keys)))
+    page.table(["candidate", "case", "label", "spectral radius"] + [_LABELS[k] for k in keys], rows, left=3)
 
 
 def render_validation_report(
@@ -99,6 +121,10 @@ def render_validation_report(
     """
     page = Page(title)
     page.text(description)
+    sampled = any(ev.protocol == "sampled_data" for ev in evals.values())
+    keys = _SAMPLED_KEYS if sampled else METRIC_KEYS
+    if sampled:
+        page.text("Protocol: " + PROTOCOL)
     page.heading("Stability on every plant and loop gain")
     rows = []
     for name, ev in evals.items():
@@ -107,13 +133,15 @@ def render_validation_report(
     page.table(["candidate", "stable everywhere", "stable cases", "max spectral radius", "unstable cases"], rows)
 
     page.heading("Metrics on the nominal plant (benchmark protocol)")
-    page.table(["candidate"] + [_LABELS[k] for k in METRIC_KEYS], _metric_rows(evals, "nominal"))
+    page.table(["candidate"] + [_LABELS[k] for k in keys], _metric_rows(evals, "nominal", keys))
     page.heading("Worst case over the plant set")
-    page.table(["candidate"] + [_LABELS[k] for k in METRIC_KEYS], _metric_rows(evals, "worst"))
+    page.table(["candidate"] + [_LABELS[k] for k in keys], _metric_rows(evals, "worst", keys))
+    if sampled:
+        _case_table(page, evals)
 
     if published:
         page.heading("Published figures beside ours")
-        page.table(["publication", "their controller", "metric", "published [%TP]", "ours", "our figure [%TP]",
+        page.table(["publication", "their controller", "metric", "published [%TP, nm]", "ours", "our figure",
                     "ours / published", "set-up differences"],
                    [[html.escape(x["source"]), html.escape(x["configuration"]), x["metric"], x["published"],
                      f"{x['candidate']} ({x['where'].replace('_', ' ')})", x["ours"], x["ratio"],
