@@ -367,9 +367,9 @@ def doc_response(block: dict, f_hz: np.ndarray) -> np.ndarray:
 def ss_response(
     A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, f_hz: ArrayLike, dt: float
 ) -> np.ndarray:
-    """``C (zI - A)^-1 B + D`` of a SISO block: by batched solves for the few frequencies
-    of a margin refinement (cheaper than python-control there), by python-control for
-    more than 64.
+    """``C (zI - A)^-1 B + D`` of a SISO block: by batched solves (cheaper than
+    python-control for a small block, or for the few frequencies of a margin
+    refinement), by python-control for a block of more than 16 states on more than 64.
 
     Parameters
     ----------
@@ -391,14 +391,18 @@ def ss_response(
         return np.full(f.shape, d, complex)
     n = A.shape[0]
     B, C = np.asarray(B, float).reshape(n, 1), np.asarray(C, float).reshape(1, n)
-    if f.size > 64:
-        # many frequencies: python-control's (slycot tb05ad: A to Hessenberg form once,
-        # then a compiled solve a frequency). The batched n x n solves below of a lifted
-        # 56-state plant on a 25 000-point grid took 1.2 GB and seconds a call.
+    if f.size > 64 and n > 16:
+        # a large block on many frequencies (a lifted 56-state plant on a 25 000-point
+        # grid: batched n x n solves took 1.2 GB and seconds a call): python-control's
+        # (slycot tb05ad: A to Hessenberg form once, then a compiled solve a frequency)
         return freqresp(control.ss(A, B, C, np.array([[d]]), dt), f)
     z = np.exp(2j * np.pi * f * dt)
-    x = np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (f.size, n, 1)))
-    return (C @ x)[:, 0, 0] + d
+    out = np.empty(f.size, complex)
+    for a in range(0, f.size, 8192):  # chunks bound the n x n systems held at once
+        zz = z[a:a + 8192]
+        x = np.linalg.solve(zz[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (zz.size, n, 1)))
+        out[a:a + 8192] = (C @ x)[:, 0, 0]
+    return out + d
 
 
 def _fir_taps(block: dict) -> np.ndarray:
