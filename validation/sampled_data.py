@@ -40,9 +40,9 @@ from dualservo.validation.engine import simulate, skip_samples
 from dualservo.validation.metrics import PesMetrics, SubstepMetrics, metrics_from_series
 
 __all__ = ["SubsampledNoise", "SubsampledSource", "SampledDataModel", "SampledDataTiming", "SubsampledDisturbances",
-           "subsampled_noise", "generate_subsampled", "modal_response", "intersample_outputs", "SampledDataFigures",
-           "sampled_data_figures", "SampledDataRun", "simulate_sampled_data", "simulate_subsampled",
-           "substep_metrics", "protocol_record", "PROTOCOL"]
+           "uniform_noise", "subsampled_noise", "generate_subsampled", "modal_response", "intersample_outputs",
+           "SampledDataFigures", "sampled_data_figures", "SampledDataRun", "simulate_sampled_data",
+           "simulate_subsampled", "substep_metrics", "protocol_record", "PROTOCOL"]
 
 PROTOCOL = (
     "sampled data (IEEJ 2022 benchmark, docs/ieej2022.md): the disturbances generated every T_s/M, the loop run at "
@@ -231,13 +231,19 @@ class SubsampledDisturbances:
         return self.vcm_input.size // self.pes_track.size
 
 
+def uniform_noise(seed: int, n: int) -> np.ndarray:
+    """``n`` values uniform on [-0.5, 0.5): ``RandomState(seed).random_sample(n) - 0.5``,
+    the benchmark's ``rng(seed, 'twister'); rand(n, 1) - 0.5``."""
+    return np.random.RandomState(seed).random_sample(n) - 0.5
+
+
 def subsampled_noise(source: SubsampledNoise, h: float, n: int) -> np.ndarray:
     """``n`` samples at step ``h`` [s] of ``source``'s output, from rest.
 
     Output ``y(j) = C x(j) (+ D w(j))`` of the ZOH model at ``h`` driven by the uniform
     sequence ``w`` (``RandomState(seed).random_sample(n) - 0.5``), shape ``(n,)``.
     """
-    w = np.random.RandomState(source.seed).random_sample(n) - 0.5
+    w = uniform_noise(source.seed, n)
     A, B, C, D = sig.tf2ss(source.num, source.den)
     Ad, Bd, Cd, Dd, _ = sig.cont2discrete((A, B, C, D), h, method="zoh")
     return _ss_filter(Ad, Bd[:, 0], Cd[0], float(Dd.item()) if source.feedthrough else 0.0, w)
