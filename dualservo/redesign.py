@@ -30,10 +30,10 @@ from dualservo.design.passes import (
     redesign_data,
     refine_design,
 )
-from dualservo.design.plants import discretize
+from dualservo.design.plants import PlantCase, discretize
 from dualservo.problem import Problem, ProblemError
 from dualservo.studies import KindResult, judge_candidates, simulated_result
-from dualservo.validation.bounds import nrro_h2_limit
+from dualservo.validation.bounds import NrroH2Limit, nrro_h2_limit
 from dualservo.validation.cache import RunCache
 from dualservo.validation.judge import (
     baseline_ratios,
@@ -43,6 +43,8 @@ from dualservo.validation.judge import (
     summary_rows,
 )
 from dualservo.validation.redesign_report import redesign_sections
+from dualservo.validation.sampled_data import SampledDataModel
+from dualservo.validation.sampled_data_lifted import SampledDataH2Limit, pes_nrro_weight, sampled_data_h2_limit
 from dualservo.validation.spectral import nrro_weight, rro_harmonic_power
 from dualservo.validation.stability import design_digest
 from dualservo.validation.study_report import render_validation_report
@@ -73,8 +75,26 @@ def redesign_inputs(built: Built) -> RedesignData:
     p, r = built.problem, built.problem.redesign
     dt, N = built.dt, p.timing.sectors
     model = built.disturbances
-    k, power = rro_harmonic_power(model, N)
     stated = {c.name: c.limit for c in p.constraints}
+    if isinstance(model, SampledDataModel):
+        # The PES-instant variance of the lifted model; the RRO is in the PES only (the head
+        # position sees it through 1 - S, which the objective cannot hold): left out of it.
+        k, power = np.arange(1, (N + 1) // 2), np.zeros((N + 1) // 2 - 1)
+        nominal = _nominal_case(built)
+        cached: dict[bytes, np.ndarray] = {}
+
+        def weight(f: np.ndarray, pv_f: np.ndarray) -> np.ndarray:
+            # every plant gets the nominal's disturbance spectrum (its VCM-input part
+            # differs with the VCM); computed once for the grid
+            key = np.asarray(f, float).tobytes()
+            if key not in cached:
+                cached[key] = pes_nrro_weight(nominal, model, dt, f)
+            return cached[key]
+    else:
+        k, power = rro_harmonic_power(model, N)
+
+        def weight(f: np.ndarray, pv_f: np.ndarray) -> np.ndarray:
+            return nrro_weight(f, pv_f, model, dt)
     return redesign_data(
         built.candidates[built.baseline_name],
         discretize(built.vcm_plant, dt),
@@ -82,10 +102,14 @@ def redesign_inputs(built: Built) -> RedesignData:
         [(discretize(c.vcm, dt), None if c.pzt is None else discretize(c.pzt, dt)) for c in built.cases],
         harmonic_grid(dt, N, n_log=r.grid_log_points, per_harmonic=r.grid_points_per_harmonic,
                       halfwidth_hz=r.grid_halfwidth_hz),
-        harmonics_hz=k / (N * dt), rro_power=power,
-        nrro_weight=lambda f, pv_f: nrro_weight(f, pv_f, model, dt),
+        harmonics_hz=k / (N * dt), rro_power=power, nrro_weight=weight,
         limits=problem_limits(p), gamma=stated.get("mismatch_bound", r.mismatch_gamma), vcm_gamma=r.vcm_mismatch_gamma,
     )
+
+
+def _nominal_case(built: Built) -> PlantCase:
+    """The nominal plants (the drive's, unvaried) as a case of the sampled-data model."""
+    return PlantCase("nominal", built.vcm_plant, built.pzt_plant)
 
 
 def _design_error(path: str, exc: Exception) -> ProblemError:
@@ -114,7 +138,10 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     data = redesign_inputs(built)
     base_name = built.baseline_name
     base = built.candidates[base_name]
-    h2 = nrro_h2_limit(data.pv, data.pm if base.dual_stage else None, built.disturbances)
+    if isinstance(built.disturbances, SampledDataModel):
+        h2: NrroH2Limit = sampled_data_h2_limit(_nominal_case(built), built.disturbances, built.dt)
+    else:
+        h2 = nrro_h2_limit(data.pv, data.pm if base.dual_stage else None, built.disturbances)
     names = {src: next((c.name for c in p.candidates if c.source == src), src) for src in ("convex", "refined")}
     try:
         convex, steps = convex_redesign(data, settings, base, names["convex"])
@@ -171,6 +198,9 @@ def run_redesign(built: Built, path: str, timings: dict, *, jobs: int = 1, progr
     )
     result = simulated_result(built, designs, judged, timings, jobs=jobs)
     result["bounds"] = {"nrpe_3sigma_pct": h2.three_sigma_pct}
+    if isinstance(h2, SampledDataH2Limit):
+        result["bounds"]["head_position_3sigma_pct"] = h2.head_position_3sigma_pct
+        record["h2_limit"]["head_position_3sigma_pct"] = h2.head_position_3sigma_pct
     result["redesign"] = record
     if published:
         result["published"] = published
