@@ -208,3 +208,20 @@ def test_timing_that_does_not_fit_is_one_keyed_line_exit_2(tmp_path, capsys, tom
     assert lines and all(line.startswith(f"error: {p}: ") for line in lines), lines
     assert any(line.startswith(f"error: {p}: {key}: ") for line in lines), lines
     assert not (out / "bad_ieej").exists()
+
+
+def test_rro_sequence_that_is_not_one_revolution_is_keyed_exit_2(tmp_path, capsys):
+    """A sequence length that does not fit the drive's timing (419 values for 420 sectors)."""
+    from dualservo.cli import main
+
+    values = [x for x in (ex.PROBLEMS / "drives" / "ieej2022_rro_sequence.txt").read_text().splitlines()
+              if x.strip() and not x.startswith("#")]
+    assert len(values) == 420
+    seq = tmp_path / "rro419.txt"
+    seq.write_text("\n".join(values[:419]) + "\n")
+    p = tmp_path / "bad_ieej.toml"
+    p.write_text(f'extends = "{ex.EXAMPLE}"\n[disturbances.rro]\nsequence_file = "{seq}"\n')
+    assert main(["run", str(p), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"error: {p}: disturbances.rro.sequence_file: has 419 samples, the drive has 420 sectors "
+                     "per revolution"], lines
