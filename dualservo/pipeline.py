@@ -11,6 +11,7 @@ from pathlib import Path
 from dualservo.build import Built, build
 from dualservo.drive_disturbances import NSS_DISTURBANCES
 from dualservo.export import closed_loop_arrays, filters_document
+from dualservo.feedback import run_feedback
 from dualservo.firmware import c_header, mat_bytes
 from dualservo.io import atomic_write_bytes, json_bytes, npz_bytes, write_set
 from dualservo.problem import ProblemError, load_problem, read_problem_data
@@ -19,7 +20,11 @@ from dualservo.reuse import MARKER, inputs_digest, marker_bytes, reusable
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
 from dualservo.validation.disturbances import DisturbanceModel, generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
+from dualservo.validation.quantisation_report import with_quantisation
+from dualservo.validation.quantised_loops import QUANTISED_REVOLUTIONS, quantised_closed_loops
 from dualservo.validation.report import plotly_js_path
+from dualservo.validation.sampled_data import SampledDataModel
+from dualservo.validation.study import make_disturbances
 
 __all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
 
@@ -41,6 +46,7 @@ RUNNERS: dict[str, Callable[..., KindResult]] = {
     "seed_reproduction": run_seed_reproduction,
     "validation": run_study,
     "redesign": run_redesign,
+    "feedback": run_feedback,
 }
 
 
@@ -129,6 +135,22 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
                 quantisation_key(built.candidates, filters, **q_args),
                 lambda: quantisation_effects(built.candidates, filters, **q_args))
         timings["quantisation"] = time.perf_counter() - t
+        spec = built.problem.validation
+        if spec is None or built.disturbances is None:
+            result["quantisation"]["closed_loop_note"] = "no [validation]: the quantised loops are not simulated"
+        elif isinstance(built.disturbances, SampledDataModel):
+            result["quantisation"]["closed_loop_note"] = (
+                "the sampled-data protocol's disturbances (their PES-rate part depends on each case's VCM) are not "
+                "one PES-rate realisation: the quantised loops are not simulated")
+        else:
+            t = time.perf_counter()
+            period = built.problem.timing.sectors
+            dist = make_disturbances(built.disturbances, min(spec.revolutions, QUANTISED_REVOLUTIONS), built.dt, period)
+            result["quantisation"]["closed_loop"] = quantised_closed_loops(
+                built.candidates, filters, built.cases, dist,
+                period=period, stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate)
+            timings["quantisation_closed_loop"] = time.perf_counter() - t
+        html_text = with_quantisation(html_text, result["quantisation"])
     timings["total"] = time.perf_counter() - t0
     failed = any(not c["satisfied"] for cand in result["candidates"] for c in cand["constraints"])
     failed |= any(not c["pass"] for c in result.get("seed_checks", []))

@@ -27,6 +27,8 @@ from dualservo.export import filters_document
 from dualservo.pipeline import check_problem
 from dualservo.problem import ProblemError, parse_problem, read_problem_data
 from dualservo.redesign import redesign_inputs, redesign_settings
+from dualservo.validation.quantised_loops import quantised_closed_loops
+from dualservo.validation.study import make_disturbances
 
 ROOT = Path(__file__).resolve().parents[1]
 F_HZ = np.geomspace(10.0, 13000.0, 400)
@@ -197,3 +199,17 @@ def test_a_replaced_design_forms_its_own_controllers(recipe):
     bare = replace(base, vcm_dob=None)
     np.testing.assert_allclose(freqresp(bare.vcm_controller(), F_HZ), freqresp(cv, F_HZ), rtol=1e-12)
     assert not np.allclose(with_rdob, freqresp(cv, F_HZ), rtol=1e-3)
+
+
+def test_a_given_baseline_is_simulated_quantised(recipe):
+    """The fixed-point closed loops (validation.quantised_loops) rebuild a given
+    controller from its exported blocks like the recipe's: Q31 costs next to nothing."""
+    b, cv, cm = recipe
+    g = build(parse_problem(_with_given(_doc(), _sos_spec(cv), _tf_spec(cm))))
+    name = g.baseline_name
+    dist = make_disturbances(g.disturbances, 12, g.dt, 220)
+    out = quantised_closed_loops({name: g.candidates[name]}, filters_document(g), g.cases, dist, period=220,
+                                 stroke_limit_track=g.problem.validation.stroke_limit_track, saturate=True)
+    entry = out["candidates"][name]
+    assert "error" not in entry["q31"], entry["q31"]
+    assert entry["q31"]["pes_3sigma_cost_pct"] < 0.1

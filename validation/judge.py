@@ -169,9 +169,11 @@ def case_metrics(ev: CandidateEvaluation) -> list[dict]:
 
 
 def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: LoopMargins,
-                     constraints: list[dict]) -> dict:
+                     constraints: list[dict], *, worst_margins: dict | None = None,
+                     flags: list[str] | None = None) -> dict:
     """One candidate of result.json (schema 1) from its evaluation, margins and
-    constraints; a sampled-data evaluation adds every case's metrics (``case_metrics``)."""
+    constraints; ``worst_margins`` and ``flags`` as :mod:`validation.margin_checks`
+    gives them; a sampled-data evaluation adds every case's metrics (``case_metrics``)."""
     record = {
         "name": name,
         "role": role,
@@ -180,6 +182,8 @@ def candidate_record(name: str, role: str, ev: CandidateEvaluation, margins: Loo
         "metrics": _metrics(ev.nominal),
         "worst_case": _metrics(ev.worst),
         "plants": len(ev.stability),
+        "worst_margins": worst_margins or {},
+        "flags": flags or [],
         "constraints": constraints,
         "unstable_cases": ev.unstable_cases,
     }
