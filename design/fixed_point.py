@@ -644,10 +644,13 @@ def _ss_zpk(A, B, C, D) -> tuple[np.ndarray, np.ndarray, float, int]:
     A = np.asarray(A, float).reshape(len(A), -1) if len(A) else np.zeros((0, 0))
     if A.size == 0:
         return np.array([]), np.array([]), float(np.asarray(D, float).item()), 0
-    zeros, poles, k = sig.ss2zpk(
-        A, np.asarray(B, float), np.asarray(C, float), np.asarray(D, float)
-    )
-    zeros, k = np.atleast_1d(zeros), float(np.squeeze(k))
+    B, C, D = np.asarray(B, float), np.asarray(C, float), np.asarray(D, float)
+    # ss2zpk forms the numerator as poly(A - B C) + (D - 1) poly(A): with B C and D far
+    # below 1 (a given controller from the PES in m to track, B scaled by the pitch) the
+    # two polynomials cancel to a few digits. The system divided by g has B C, D ~ 1.
+    g = float(max(abs(D.item()), np.linalg.norm(B) * np.linalg.norm(C))) or 1.0
+    zeros, poles, k = sig.ss2zpk(A, B / g, C, D / g)
+    zeros, k = np.atleast_1d(zeros), float(np.squeeze(k)) * g
     # relative degree r: k prod(z - z_i)/prod(z - p_i) = z^-r k z^r prod(z - z_i)/prod(z - p_i)
     r = poles.size - zeros.size
     return np.concatenate([zeros, np.zeros(r)]), poles, k, r

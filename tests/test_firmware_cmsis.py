@@ -122,6 +122,13 @@ def test_cmsis_biquads_bit_exact_on_every_block(problem):
                                       f"{bad.size} samples, first n={bad[0]}: {got[bad[0]]} vs {want[bad[0]]}")
                 checked += 1
             scale = blk.fixed(fmt).scale
+            if fmt == "q15" and scale.shift > 15:
+                # a gain of 2^15 or more (the IEEJ drive's P_m_hat = K_m z^-1, K_m = 1.9e7 track
+                # per m of PZT command) has no arm_scale_q15 form; the reference refuses it too
+                assert abs(blk.gain) >= 2.0 ** 15, f"{stem} {label}: shift {scale.shift} for a gain {blk.gain}"
+                with pytest.raises(ValueError, match="shift <= 15"):
+                    cmsis.scale_q15(x, int(scale.q), int(scale.shift))
+                continue
             if fmt == "q15":
                 got = dsp.arm_scale_q15(x, int(scale.q), int(scale.shift))
                 want = cmsis.scale_q15(x, int(scale.q), int(scale.shift))
