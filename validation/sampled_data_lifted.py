@@ -310,20 +310,33 @@ def sampled_data_h2_limits(case: PlantCase, model: SampledDataModel, dt: float, 
     ``(1/M) sum_m E z_m^2`` of the lifted model); ``"pes_instants"``: the least variance
     at the PES instants only (what a PES-rate H2 design minimises; also the least NRPE).
     Each by LQG controllers with measurement noise ``eps`` driven towards zero (the PES
-    has none) and a control weight ``rho`` relative to the direct term, their figures
+    has none) and a control weight ``rho`` relative to the direct term (100 or 1e4 times
+    it where the Riccati equation fails; ``H2Limit.rho`` the one used), their figures
     evaluated exactly on the other cost too (:func:`closed_loop_covariance`): achievable
     figures, upper bounds of the infimum that settle as ``eps`` falls (``history``:
     ``(eps, variance)``).
     """
     lp = lifted_plant(case, model, dt)
     M = lp.steps_per_sample
-    gains = {}
+    gains, used = {}, {}
     for name, rows in (("head_position", slice(0, M)), ("pes_instants", slice(0, 1))):
         Cz, Dzu = lp.Cz[rows], lp.Dzu[rows]
         m = Cz.shape[0]
-        R = Dzu.T @ Dzu / m
-        R = R + rho * max(float(np.trace(R)), float(np.linalg.norm(lp.C @ lp.B) ** 2)) * np.eye(2)
-        gains[name] = (rows, _lq_gain(lp, Cz.T @ Cz / m, Cz.T @ Dzu / m, R))
+        R0 = Dzu.T @ Dzu / m
+        scale = max(float(np.trace(R0)), float(np.linalg.norm(lp.C @ lp.B) ** 2))
+        # at the PES instants alone R0 = 0 (y(k) has no direct term from u(k)): a near
+        # cheap-control Riccati equation whose QZ reordering fails or not with the BLAS's
+        # rounding; a larger control weight is tried then (any weight gives an achievable
+        # controller, whose figure is evaluated exactly below; ``rho`` records the one used)
+        for r in (rho, 100 * rho, 1e4 * rho):
+            try:
+                gains[name] = (rows, _lq_gain(lp, Cz.T @ Cz / m, Cz.T @ Dzu / m, R0 + r * scale * np.eye(2)))
+                used[name] = r
+                break
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+        else:
+            raise ValueError(f"no LQ gain for the {name.replace('_', ' ')} cost (the Riccati equation failed)")
     hist: dict[str, list[tuple[float, float]]] = {name: [] for name in gains}
     for eps in eps_track:
         try:
@@ -342,7 +355,7 @@ def sampled_data_h2_limits(case: PlantCase, model: SampledDataModel, dt: float, 
         if not h:
             raise ValueError("no LQG controller stabilised the lifted plant")
         best = min(h, key=lambda x: x[1])
-        out[name] = H2Limit(best[1], rho, tuple(h))
+        out[name] = H2Limit(best[1], used[name], tuple(h))
     return out
 
 
