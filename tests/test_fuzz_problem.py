@@ -40,10 +40,16 @@ FUZZ = settings(
 
 
 def _source(path: Path) -> dict:
-    """A problem file as a dict, its ``extends`` made absolute so the copy still finds its base."""
+    """A problem file as a dict, its ``extends`` and its candidates' controller files made
+    absolute so the copy still finds its base and its data."""
     data = tomllib.loads(path.read_text(encoding="utf-8"))
     if isinstance(data.get("extends"), str):
         data["extends"] = str((path.parent / data["extends"]).resolve())
+    for cand in data.get("candidates", []):
+        for key in ("vcm_controller", "pzt_controller"):
+            given = cand.get(key)
+            if isinstance(given, dict) and isinstance(given.get("file"), str):
+                given["file"] = str((path.parent / given["file"]).resolve())
     return data
 
 
