@@ -56,12 +56,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
+import control
 import numpy as np
 import scipy.linalg
 import scipy.signal as sig
 from numpy.typing import ArrayLike
 
 from dualservo.design.errors import FirmwareError
+from dualservo.design.lti import freqresp
 from dualservo.design.margins import margin_grid
 
 __all__ = [
@@ -707,13 +709,14 @@ def ss_response(
 ) -> np.ndarray:
     """``C (zI - A)^-1 B + D`` of a SISO system.
 
-    ``"solve"``: batched LU solves (cheaper than python-control for the few frequencies
-    of a margin refinement, and as accurate for the controllers, whose states span many
-    decades). ``"schur"``: the complex Schur form ``A = Z T Z^H`` once, then one
-    back-substitution in ``T`` vectorised over the frequencies, ``O(n^2)`` a frequency
-    instead of ``O(n^3)``; for well-scaled systems such as the modal plants (it agrees
-    with ``"solve"`` to ~1e-14 on them, and loses digits where ``|H|`` is far below
-    ``|C| |B|``).
+    ``"solve"``: batched LU solves (cheaper than python-control for a small block, or
+    for the few frequencies of a margin refinement, and as accurate for the
+    controllers, whose states span many decades), by python-control for a block of more
+    than 16 states on more than 64 frequencies. ``"schur"``: the complex Schur form
+    ``A = Z T Z^H`` once, then one back-substitution in ``T`` vectorised over the
+    frequencies, ``O(n^2)`` a frequency instead of ``O(n^3)``; for well-scaled systems
+    such as the modal plants (it agrees with ``"solve"`` to ~1e-14 on them, and loses
+    digits where ``|H|`` is far below ``|C| |B|``).
 
     Parameters
     ----------
@@ -736,10 +739,19 @@ def ss_response(
         return np.full(f.shape, d, complex)
     n = A.shape[0]
     B, C = np.asarray(B, float).reshape(n, 1), np.asarray(C, float).reshape(1, n)
+    if method == "solve" and f.size > 64 and n > 16:
+        # a large block on many frequencies (a lifted 56-state plant on a 25 000-point
+        # grid: batched n x n solves took 1.2 GB and seconds a call): python-control's
+        # (slycot tb05ad: A to Hessenberg form once, then a compiled solve a frequency)
+        return freqresp(control.ss(A, B, C, np.array([[d]]), dt), f)
     z = np.exp(2j * np.pi * f * dt)
     if method == "solve":
-        x = np.linalg.solve(z[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (f.size, n, 1)))
-        return (C @ x)[:, 0, 0] + d
+        out = np.empty(f.size, complex)
+        for a in range(0, f.size, 8192):  # chunks bound the n x n systems held at once
+            zz = z[a:a + 8192]
+            x = np.linalg.solve(zz[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (zz.size, n, 1)))
+            out[a:a + 8192] = (C @ x)[:, 0, 0]
+        return out + d
     return SchurForm.of(A, B, C, D, dt).response(f)
 
 
@@ -879,12 +891,14 @@ def response_errors(
     (``blk.response`` in ``fmt``, ``form``) on ``f_hz``, if already computed."""
     h = doc_response(block, f_hz) if reference is None else reference
     hq = blk.response(f_hz, float(block["sample_time_s"]), fmt, form) if quantised is None else quantised
-    rel = np.abs(hq / h - 1)
+    # a zero block (the parallel structure's P_m_hat) quantised to zero has no error
+    rel = np.abs(np.divide(hq, h, out=np.ones(h.shape, complex), where=(h != 0) | (hq != 0)) - 1)
     i = int(np.argmax(rel))
+    peak = float(np.max(np.abs(h)))
     return {
         "max_rel_response_error": float(rel[i]),
         "at_hz": float(f_hz[i]),
-        "max_error_rel_peak": float(np.max(np.abs(hq - h)) / np.max(np.abs(h))),
+        "max_error_rel_peak": float(np.max(np.abs(hq - h))) / peak if peak > 0 else 0.0,
     }
 
 

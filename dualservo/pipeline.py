@@ -18,11 +18,12 @@ from dualservo.problem import ProblemError, load_problem, read_problem_data
 from dualservo.redesign import run_redesign
 from dualservo.reuse import MARKER, inputs_digest, marker_bytes, reusable
 from dualservo.studies import KindResult, run_seed_reproduction, run_study
-from dualservo.validation.disturbances import generate
+from dualservo.validation.disturbances import DisturbanceModel, generate
 from dualservo.validation.quantisation import quantisation_effects, quantisation_key
 from dualservo.validation.quantisation_report import with_quantisation
 from dualservo.validation.quantised_loops import QUANTISED_REVOLUTIONS, quantised_closed_loops
 from dualservo.validation.report import plotly_js_path
+from dualservo.validation.sampled_data import SampledDataModel
 from dualservo.validation.study import make_disturbances
 
 __all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
@@ -77,7 +78,7 @@ def check_problem(path: str | Path) -> Built:
     """
     built = build(load_problem(path), str(path))
     period = built.problem.timing.sectors
-    if built.disturbances is not None:
+    if isinstance(built.disturbances, DisturbanceModel):  # a sampled-data model was checked when built
         try:
             generate(built.disturbances, built.dt, 2 * period, period=period)
         except (ValueError, ArithmeticError) as exc:
@@ -137,6 +138,10 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
         spec = built.problem.validation
         if spec is None or built.disturbances is None:
             result["quantisation"]["closed_loop_note"] = "no [validation]: the quantised loops are not simulated"
+        elif isinstance(built.disturbances, SampledDataModel):
+            result["quantisation"]["closed_loop_note"] = (
+                "the sampled-data protocol's disturbances (their PES-rate part depends on each case's VCM) are not "
+                "one PES-rate realisation: the quantised loops are not simulated")
         else:
             t = time.perf_counter()
             period = built.problem.timing.sectors
