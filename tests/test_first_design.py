@@ -27,6 +27,9 @@ DRIVES = [
     ("nss_v1", "nss_v1_cases.toml", 700.0, None),
     ("nss_v2", "nss_v2_cases.toml", 700.0, None),
     ("test_drive_12", None, 300.0, 1500.0),
+    # the multirate, 15-mode drive: at 700 / 2000 Hz its PZT's cheap-control Riccati
+    # equation is refused (DARE residual 4e-3 relative)
+    ("ieej2022", "ieej2022_example.toml", 500.0, 1500.0),
 ]
 
 
