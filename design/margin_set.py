@@ -49,7 +49,7 @@ from dualservo.design.dualstage import DualStageDesign, LoopController
 from dualservo.design.filters import notch_bank
 from dualservo.design.lti import gain
 from dualservo.design.margins import Crossing, Margins, margin_grid
-from dualservo.design.plants import ModalPlant, Plant, PlantCase, continuous_ss, discretize
+from dualservo.design.plants import ModalPlant, Plant, PlantCase, continuous_ss, discretize, split_delay
 from dualservo.design.rdob import DisturbanceObserver, equivalent_controller_response
 
 __all__ = [
@@ -435,13 +435,7 @@ def _zoh_response(plant: Plant, dt: float) -> PlantResponse:
         return DiscreteResponse(siso_response(discretize(plant, dt)))
     A, B, C, D = continuous_ss(plant)
     n = A.shape[0]
-    whole, frac = divmod(plant.input_delay_s, dt)
-    d = int(round(whole))
-    theta = float(frac)
-    if np.isclose(theta, dt):
-        d, theta = d + 1, 0.0
-    elif np.isclose(theta, 0.0):
-        theta = 0.0
+    d, theta = split_delay(plant.input_delay_s, dt)
     blocks = n // 2
     Ab = np.array([A[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] for i in range(blocks)]).reshape(blocks, 2, 2)
     Bb = B[:, 0].reshape(blocks, 2)

@@ -22,6 +22,7 @@ __all__ = [
     "Mode",
     "ModalPlant",
     "Plant",
+    "split_delay",
     "PlantCase",
     "StatePlant",
     "continuous_ss",
@@ -264,6 +265,18 @@ def continuous_ss(plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     )
 
 
+def split_delay(delay_s: float, dt: float) -> tuple[int, float]:
+    """``(d, theta)`` with ``delay_s = d dt + theta``, ``0 <= theta < dt`` [s]; a whole
+    number of samples, which divmod returns a rounding error either side, is whole."""
+    whole, frac = divmod(delay_s, dt)
+    d, theta = int(round(whole)), float(frac)
+    if np.isclose(theta, dt):
+        return d + 1, 0.0
+    if np.isclose(theta, 0.0):
+        return d, 0.0
+    return d, theta
+
+
 def discretize(plant: Plant, dt: float) -> control.StateSpace:
     """Exact zero-order-hold discretisation at ``dt`` [s], input delay included; a modal
     plant with a multirate input (``plant.multirate``) lifted to ``dt``
@@ -305,14 +318,7 @@ def discretize(plant: Plant, dt: float) -> control.StateSpace:
                              f"(input delay {plant.input_delay_s} s, feedthrough {D.item()})")
         return lift(A, B, C, dt, multirate)
     n = A.shape[0]
-    whole, frac = divmod(plant.input_delay_s, dt)
-    d = int(round(whole))
-    theta = float(frac)
-    # a whole number of samples n T comes back from divmod a rounding error either side
-    if np.isclose(theta, dt):
-        d, theta = d + 1, 0.0
-    elif np.isclose(theta, 0.0):
-        theta = 0.0
+    d, theta = split_delay(plant.input_delay_s, dt)
     Phi, Gam = zoh_integrals(A, B, dt)
     if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(Gam))):
         if isinstance(plant, StatePlant):
