@@ -22,6 +22,7 @@ from dualservo.disturbance_spec import (
     ForceShapedSpec,
     PositionNoiseSpec,
     PositionShapedSpec,
+    RroSpec,
     SectionSpec,
     SubsampledSpec,
 )
@@ -117,6 +118,23 @@ def _polynomial(sections: list[SectionSpec]) -> np.ndarray:
     return p
 
 
+def _rro_sequence(r: RroSpec, key: str, pitch: float, errors: list[tuple[str, str]], *,
+                  sectors: int | None = None) -> tuple[float, ...]:
+    """The RRO sequence file of ``r`` in track (empty without one); a file that cannot be
+    read, or whose length is not ``sectors`` (when given), is an error of ``key``."""
+    if r.sequence_file is None:
+        return ()
+    try:
+        values = read_sequence(r.sequence_file)
+    except ValueError as exc:
+        errors.append((f"{key}.rro.sequence_file", str(exc)))
+        return ()
+    if sectors is not None and values.size != sectors:
+        errors.append((f"{key}.rro.sequence_file", f"has {values.size} samples, the drive has {sectors} "
+                       f"sectors per revolution ({r.sequence_file})"))
+    return tuple(values / pitch) if r.sequence_unit == "nm" else tuple(values)
+
+
 def _sampled_data(spec: DisturbancesSpec, sub: SubsampledSpec, *, sectors: int, dt: float, pitch: float, key: str,
                   errors: list[tuple[str, str]]) -> SampledDataModel | None:
     """``[disturbances.subsampled]`` (and the RRO at the PES) as a :class:`SampledDataModel`
@@ -137,13 +155,7 @@ def _sampled_data(spec: DisturbancesSpec, sub: SubsampledSpec, *, sectors: int, 
                            "a sequence has one value a PES sample, not one a sub-step"))
         if r.harmonics:
             errors.append((f"{key}.rro.harmonics", "with [disturbances.subsampled] the RRO is a sequence file only"))
-        if r.sequence_file is not None:
-            try:
-                values = read_sequence(r.sequence_file)
-            except ValueError as exc:
-                errors.append((f"{key}.rro.sequence_file", str(exc)))
-            else:
-                sequence = tuple(values / pitch) if r.sequence_unit == "nm" else tuple(values)
+        sequence = _rro_sequence(r, key, pitch, errors)
     sources = []
     for i, src in enumerate(sub.sources):
         scale = 1.0 / (pitch * 1e-9) if src.at == "head_position_m" else 1.0  # m to track
@@ -214,17 +226,7 @@ def drive_disturbances(spec: DisturbancesSpec, *, sectors: int, dt: float, track
         if high:
             errors.append((f"{key}.rro.harmonics", f"{high} at or above Nyquist: a revolution of {sectors} "
                            f"sectors holds harmonics below {sectors / 2:g}"))
-        sequence: tuple[float, ...] = ()
-        if r.sequence_file is not None:
-            try:
-                values = read_sequence(r.sequence_file)
-            except ValueError as exc:
-                errors.append((f"{key}.rro.sequence_file", str(exc)))
-            else:
-                if values.size != sectors:
-                    errors.append((f"{key}.rro.sequence_file", f"has {values.size} samples, the drive has {sectors} "
-                                   f"sectors per revolution ({r.sequence_file})"))
-                sequence = tuple(values / pitch) if r.sequence_unit == "nm" else tuple(values)
+        sequence = _rro_sequence(r, key, pitch, errors, sectors=sectors)
         rro = Rro(tuple(r.harmonics), r.amplitudes(pitch), sequence)
     if errors:
         raise ProblemError("", errors)
