@@ -277,7 +277,12 @@ def _tangent_bound(beta: np.ndarray, h0: np.ndarray, h):
 
 @dataclass(frozen=True)
 class ConvexResult:
-    """What was asked (limits) and what was got (coefficients, values, solver report)."""
+    """What was asked (limits) and what was got (coefficients, values, solver report).
+
+    ``duals`` are each constraint group's multipliers, per unit of the limit as named,
+    in the order the cones are posed; the peak-sensitivity and low-band cones are posed
+    only at the points where they can bind (:func:`_may_bind`), the others' multipliers
+    being zero."""
 
     coefficients: np.ndarray
     taps: np.ndarray
@@ -374,9 +379,9 @@ def solve_rdob_q(
         deferred = ()
     # shadow prices per unit of each limit as named (the stroke cones are in track, their limits in %TP);
     # a limit left out is inactive at the optimum: its dual is zero
-    duals = {name: np.concatenate([np.zeros(x.size) if _group(name) in deferred else _flat(x.dual_value) for x in v])
-             / scale / (100 if name.endswith("_pct") else 1)
-             for name, v in cons.items() if v}
+    duals = {name: np.concatenate([np.zeros(x.size) if _group(name) in deferred else _flat(x.dual_value) for x in v]
+                                  or [np.zeros(0)]) / scale / (100 if name.endswith("_pct") else 1)
+             for name, v in cons.items() if v or name in ("peak_sensitivity_db", "pzt_low_band_share")}
     return ConvexResult(
         cv, fir_from_coefficients(cv), float(prob.value) / scale, prob.status, solver,
         solve_time, iterations, limits, evaluate(pb, cv), duals, deferred,
@@ -394,6 +399,9 @@ def solve_rdob_q(
 # and the refinement from it (IPOPT stopped at its 60 iterations) then ended infeasible and
 # kept the convex FIR, where from the whole problem's optimum it gives an IIR (PES 3 sigma
 # 9.154 %TP): the refinement, not the convex optimum, is that sensitive.
+# Since the peak and low-band cones are posed only where they can bind (_may_bind), the
+# whole problem has fewer of them and the saving is smaller: on the small PZT problem of
+# tests/test_redesign.py it is none (23 iterations deferred, 22 whole).
 DEFER_BELOW = 0.9
 DEFER_MARGIN = 1e-6
 _STROKE = ("pzt_stroke_peak_epigraph", "pzt_stroke_peak_pct", "pzt_stroke_3sigma_pct")
@@ -608,16 +616,20 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         cons["waterbed_amplification_db"] = [cp.SOC(cp.multiply(lim, low_m) if pb.at is not None else lim,
                                                     cp.vstack([mr, mi]), axis=0)]
     if peak_db is not None:
-        lim = np.full(pb.f_hz.size, 10 ** (peak_db / 20))
-        cons["peak_sensitivity_db"] = [cp.SOC(cp.multiply(lim, low) if pb.at is not None else lim,
-                                              cp.vstack([sr, si]), axis=0)]
+        # on the nominal and the robust plants (the thin-margin ones peak far above the
+        # nominal), at the points where the limit can bind (:func:`_may_bind`)
+        lim = 10 ** (peak_db / 20)
+        rows = [(pb.s0, pb.beta, low)]
         if pb.robust is not None:
-            # and on the robust plants (the thin-margin ones peak far above the nominal)
-            for s0p, low_p in zip(pb.robust.s0, pb.plant_lower_bounds(h)):
-                spr = cp.multiply(s0p.real, re) - cp.multiply(s0p.imag, im)
-                spi = cp.multiply(s0p.imag, re) + cp.multiply(s0p.real, im)
-                cons["peak_sensitivity_db"].append(cp.SOC(cp.multiply(lim, low_p) if pb.at is not None else lim,
-                                                          cp.vstack([spr, spi]), axis=0))
+            rows += list(zip(pb.robust.s0, pb.robust.beta, pb.plant_lower_bounds(h)))
+        cons["peak_sensitivity_db"] = []
+        for s0p, bp, low_p in rows:
+            pts = _may_bind(pb, s0p, s0p * (1 - pb.g), *(lim * e for e in _bound_ends(pb, bp)))
+            if pts.size:
+                spr = cp.multiply(s0p.real[pts], re[pts]) - cp.multiply(s0p.imag[pts], im[pts])
+                spi = cp.multiply(s0p.imag[pts], re[pts]) + cp.multiply(s0p.real[pts], im[pts])
+                rhs = lim * low_p[pts] if pb.at is not None else np.full(pts.size, lim)
+                cons["peak_sensitivity_db"].append(cp.SOC(rhs, cp.vstack([spr, spi]), axis=0))
     if np.any(np.isfinite(pb.h_bound)):
         # The mismatch bound of (30), only where the bound bites: with 0 <= h <= 1 a bound above 1 is implied, and
         # the huge bounds where the mismatch vanishes would spoil the conditioning.
@@ -648,11 +660,42 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
             if s3 is not None:
                 cons["pzt_stroke_3sigma_pct"] = [u <= s3]
         if share is not None and pb.low_band_hz is not None:
-            sel = pb.f_hz <= pb.low_band_hz
-            lim = share * np.abs(pb.one_minus_s_base[sel])
-            cons["pzt_low_band_share"] = [cp.SOC(cp.multiply(lim, low[sel]) if pb.at is not None else lim,
-                                                 cp.vstack([yr[sel], yi[sel]]), axis=0)]
+            ref = share * np.abs(pb.one_minus_s_base)
+            lo0, lo1 = _bound_ends(pb, pb.beta)
+            pts = _may_bind(pb, ya, ya + yb, ref * lo0, ref * lo1)
+            pts = pts[pb.f_hz[pts] <= pb.low_band_hz]
+            cons["pzt_low_band_share"] = [cp.SOC(cp.multiply(ref[pts], low[pts]) if pb.at is not None else ref[pts],
+                                                 cp.vstack([yr[pts], yi[pts]]), axis=0)] if pts.size else []
     return {"_c": c, "_objective": obj, "_constraints": cons, "_definitions": definitions}
+
+
+def _bound_ends(pb: RdobDesignProblem, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The affine lower bound of ``|1 + beta h|`` the cones use (:func:`_tangent_bound`
+    at the linearisation point) at ``h = 0`` and ``h = 1`` on the main grid; ones under
+    approximation (31)."""
+    if pb.at is None:
+        one = np.ones(pb.f_hz.size)
+        return one, one
+    d0 = 1 + beta * pb.at[0]
+    u = d0 / np.abs(d0)
+    return np.real(np.conj(u)), np.real(np.conj(u) * (1 + beta))
+
+
+def _may_bind(pb: RdobDesignProblem, x0: np.ndarray, x1: np.ndarray, r0: np.ndarray, r1: np.ndarray) -> np.ndarray:
+    """Indices of the main-grid points where a cone ``|x(h)| <= r(h)``, with ``x``
+    (complex) and ``r`` affine in the real numerator value ``h`` and ``x0, x1, r0, r1``
+    their values at ``h = 0`` and ``h = 1``, can bind for some ``0 <= h <= 1``.
+
+    ``|x(h)|`` is convex in ``h``, so on ``[0, 1]`` it is largest at an end, and ``r(h)``
+    is smallest at an end: where ``max(|x0|, |x1|) <= min(r0, r1)`` the cone holds for
+    every ``h`` the box ``h_range`` admits, and leaving it out leaves the feasible set,
+    hence the optimum, as it is. On redesign_vcm_q's grid (3068 points, nominal and six
+    robust plants) 188 of the 21 476 peak-sensitivity cones can bind. Without the box
+    (``nonnegative`` false) every point is kept."""
+    if not pb.nonnegative:
+        return np.arange(np.size(x0))
+    can = np.maximum(np.abs(x0), np.abs(x1)) > (1 - 1e-9) * np.minimum(r0, r1)
+    return np.flatnonzero(can)
 
 
 def _culprits(pb: RdobDesignProblem, objective: str, limits: QLimits, solver: str, *,

@@ -709,10 +709,9 @@ def ss_response(
 ) -> np.ndarray:
     """``C (zI - A)^-1 B + D`` of a SISO system.
 
-    ``"solve"``: batched LU solves (cheaper than python-control for a small block, or
-    for the few frequencies of a margin refinement, and as accurate for the
-    controllers, whose states span many decades), by python-control for a block of more
-    than 16 states on more than 64 frequencies. ``"schur"``: the complex Schur form
+    ``"solve"``: :func:`design.lti.freqresp` (the Hessenberg form once, then a solve a
+    frequency vectorised over the grid; as accurate for the controllers, whose states
+    span many decades, as SLICOT's TB05AD). ``"schur"``: the complex Schur form
     ``A = Z T Z^H`` once, then one back-substitution in ``T`` vectorised over the
     frequencies, ``O(n^2)`` a frequency instead of ``O(n^3)``; for well-scaled systems
     such as the modal plants (it agrees with ``"solve"`` to ~1e-14 on them, and loses
@@ -739,19 +738,8 @@ def ss_response(
         return np.full(f.shape, d, complex)
     n = A.shape[0]
     B, C = np.asarray(B, float).reshape(n, 1), np.asarray(C, float).reshape(1, n)
-    if method == "solve" and f.size > 64 and n > 16:
-        # a large block on many frequencies (a lifted 56-state plant on a 25 000-point
-        # grid: batched n x n solves took 1.2 GB and seconds a call): python-control's
-        # (slycot tb05ad: A to Hessenberg form once, then a compiled solve a frequency)
-        return freqresp(control.ss(A, B, C, np.array([[d]]), dt), f)
-    z = np.exp(2j * np.pi * f * dt)
     if method == "solve":
-        out = np.empty(f.size, complex)
-        for a in range(0, f.size, 8192):  # chunks bound the n x n systems held at once
-            zz = z[a:a + 8192]
-            x = np.linalg.solve(zz[:, None, None] * np.eye(n) - A, np.broadcast_to(B, (zz.size, n, 1)))
-            out[a:a + 8192] = (C @ x)[:, 0, 0]
-        return out + d
+        return freqresp(control.ss(A, B, C, np.array([[d]]), dt), f)
     return SchurForm.of(A, B, C, D, dt).response(f)
 
 

@@ -71,10 +71,56 @@ def freqresp(sys: control.StateSpace, f_hz: ArrayLike) -> NDArray[np.complex128]
         out = np.broadcast_to(np.asarray(sys.D, complex), (f.size, ny, nu)).copy()
     else:
         z = np.exp(2j * np.pi * f * sys.dt)
-        out = np.moveaxis(np.asarray(sys(z, squeeze=False, warn_infinite=False)), -1, 0)
+        batched = _batched_response(sys, z) if sys.nstates <= BATCHED_MAX_STATES else None
+        out = np.moveaxis(np.asarray(sys(z, squeeze=False, warn_infinite=False)), -1, 0) if batched is None else batched
     if ny == 1 and nu == 1:
         return out[:, 0, 0]
     return out
+
+
+# Systems up to this many states are evaluated the way SLICOT's TB05AD does it (A reduced
+# once to upper Hessenberg form H = Q^T A Q, then each (zI - H) X = Q^T B solved by
+# Gaussian elimination with partial pivoting between adjacent rows), with the
+# elimination vectorised over the grid instead of one library call per frequency;
+# larger ones go to python-control, which calls TB05AD once per frequency. The
+# vectorised elimination costs O(n) array operations a chunk of the grid: 3 to 13 times
+# faster than TB05AD on the drives' plants and controllers (5 to 14 states), as fast at
+# 20 states, slower above (benchmarks/bench_freqresp.py).
+BATCHED_MAX_STATES = 16
+_BATCH_ELEMENTS = 1 << 21  # complex entries of the chunk's (zI - H) matrices
+
+
+def _batched_response(sys: control.StateSpace, z: np.ndarray) -> np.ndarray | None:
+    """``C (zI - A)^-1 B + D`` at every ``z``, ``(n_f, n_y, n_u)``; None where some
+    ``zI - A`` is singular or the result is not finite (a pole on the grid), which the
+    caller's TB05AD path reports as infinite."""
+    A = np.asarray(sys.A, float)
+    H, Q = sla.hessenberg(A, calc_q=True)
+    Bq = Q.T @ np.asarray(sys.B, float)
+    Cq = np.asarray(sys.C, float) @ Q
+    D = np.asarray(sys.D, float)
+    n = A.shape[0]
+    out = np.empty((z.size, Cq.shape[0], Bq.shape[1]), complex)
+    step = max(1, _BATCH_ELEMENTS // (n * n))
+    idx = np.arange(n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for s in range(0, z.size, step):
+            zz = z[s : s + step]
+            M = np.broadcast_to(-H, (zz.size, n, n)).astype(complex)
+            M[:, idx, idx] += zz[:, None]
+            X = np.broadcast_to(Bq, (zz.size, *Bq.shape)).astype(complex)
+            for k in range(n - 1):  # eliminate the subdiagonal entry of column k
+                swap = np.abs(M[:, k + 1, k]) > np.abs(M[:, k, k])
+                if np.any(swap):
+                    M[swap, k : k + 2] = M[swap, k + 1 : k - 1 if k else None : -1]
+                    X[swap, k : k + 2] = X[swap, k + 1 : k - 1 if k else None : -1]
+                piv = M[:, k + 1, k] / M[:, k, k]
+                M[:, k + 1, k + 1 :] -= piv[:, None] * M[:, k, k + 1 :]
+                X[:, k + 1] -= piv[:, None] * X[:, k]
+            for k in range(n - 1, -1, -1):  # back substitution
+                X[:, k] = (X[:, k] - np.einsum("fj,fjm->fm", M[:, k, k + 1 :], X[:, k + 1 :])) / M[:, k, k][:, None]
+            out[s : s + step] = Cq @ X + D
+    return out if np.all(np.isfinite(out)) else None
 
 
 def zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:

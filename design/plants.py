@@ -7,6 +7,7 @@ Units: position in tracks, VCM input in amperes, PZT input in volts, time in sec
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -282,6 +283,11 @@ def discretize(plant: Plant, dt: float) -> control.StateSpace:
     plant with a multirate input (``plant.multirate``) lifted to ``dt``
     (:func:`design.multirate.lift`).
 
+    A run asks for each case's model many times (stability, simulation, margins,
+    quantisation): the matrices of the last plants discretised are kept
+    (:data:`ZOH_MEMO` of them, the plants being hashable), and every call returns a
+    new :class:`control.StateSpace` of copies.
+
     A delay ``tau = d dt + theta`` (``0 <= theta < dt``) gives
     ``x+ = Phi x + Gamma_0 u(k-d) + Gamma_1 u(k-d-1)`` with
     ``Gamma_0 = int_0^{dt-theta} e^{As} ds B`` and
@@ -310,6 +316,21 @@ def discretize(plant: Plant, dt: float) -> control.StateSpace:
     """
     if not dt > 0:
         raise ValueError(f"sample time must be > 0 s, got {dt}")
+    A, B, C, D = _zoh_matrices(plant, float(dt))
+    return control.ss(A.copy(), B.copy(), C.copy(), D.copy(), dt)
+
+
+ZOH_MEMO = 512
+"""Plants whose ZOH matrices :func:`discretize` keeps (a few plant sets' worth)."""
+
+
+@functools.lru_cache(maxsize=ZOH_MEMO)
+def _zoh_matrices(plant: Plant, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    sys = _discretize(plant, dt)
+    return tuple(np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))  # type: ignore[return-value]
+
+
+def _discretize(plant: Plant, dt: float) -> control.StateSpace:
     A, B, C, D = continuous_ss(plant)
     multirate = getattr(plant, "multirate", None)  # a StatePlant has none
     if multirate is not None:

@@ -29,11 +29,9 @@ def _problems(paths: list[str]) -> list[Path]:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from dualservo.pipeline import run_problem, write_index
-    from dualservo.validation.cache import RunCache
+    from dualservo.pipeline import run_problems, write_index
 
     out = Path(args.out)
-    cache = RunCache()
     status = 0
     rows = []
     reused: set[str] = set()
@@ -46,20 +44,30 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         with executor(args.executor) as threads:
             jobs = args.jobs if threads is None else max(threads, 2)
-            for path in paths:
-                if not args.quiet:
-                    print(f"running {path} ...", file=sys.stderr, flush=True)
-                outcome = run_problem(path, out, jobs=jobs, progress=not args.quiet, cache=cache, force=args.force)
+            # problems side by side on this machine's processes; on a cluster one at a time,
+            # each one's sweeps on its workers
+            side_by_side = threads is None and args.jobs > 1 and len(paths) > 1
+            if side_by_side and not args.quiet:
+                print(f"running {len(paths)} problems, up to {min(args.jobs, len(paths))} at once ...",
+                      file=sys.stderr, flush=True)
+            outcomes = run_problems(paths, out, jobs=jobs, side_by_side=side_by_side, progress=not args.quiet,
+                                    force=args.force, started=None if args.quiet else _announce)
+            finished = {}
+            for outcome in outcomes:
+                finished[outcome.path] = outcome
                 if outcome.reused:
                     reused.add(outcome.name)
-                    if not args.quiet:
-                        print(f"reused {out / outcome.name}: inputs unchanged since it was written (--force "
-                              "recomputes)", file=sys.stderr, flush=True)
+                if not args.quiet and outcome.reused:
+                    print(f"reused {out / outcome.name}: inputs unchanged since it was written (--force "
+                          "recomputes)", file=sys.stderr, flush=True)
+                elif not args.quiet and side_by_side:
+                    print(f"finished {outcome.path}", file=sys.stderr, flush=True)
                 for line in outcome.errors:
                     print(line, file=sys.stderr)
+            for path in paths:  # the summary in the order given
+                outcome = finished[str(path)]
                 status = max(status, outcome.status)
-                for s in outcome.summary:
-                    rows.append((outcome.name, s))
+                rows += [(outcome.name, s) for s in outcome.summary]
     except ExecutorError as exc:
         print(f"error: --executor: {exc}", file=sys.stderr)
         return 2
@@ -67,6 +75,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if rows:
         _print_summary(rows)
     return status
+
+
+def _announce(path: Path) -> None:
+    print(f"running {path} ...", file=sys.stderr, flush=True)
 
 
 def _print_summary(rows) -> None:

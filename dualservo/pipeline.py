@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-import shutil
+import json
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -26,7 +28,7 @@ from dualservo.validation.report import plotly_js_path
 from dualservo.validation.sampled_data import SampledDataModel
 from dualservo.validation.study import make_disturbances
 
-__all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "write_index"]
+__all__ = ["Outcome", "RUNNERS", "check_problem", "run_problem", "run_problems", "write_index"]
 
 
 @dataclass
@@ -179,14 +181,100 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     return Outcome(str(path), name, status, [], summary)
 
 
+# How long a problem of each kind runs a candidate, relative to the others, for the
+# order of a parallel run when no earlier result.json says (the redesigns are the long
+# ones).
+_KIND_WEIGHT = {"redesign": 3.0, "feedback": 2.0}
+
+
+def _expected_seconds(path: Path, out_dir: Path) -> float:
+    """The problem's total time in the result.json an earlier run left in ``out_dir``,
+    or a weight by its kind and number of candidates (a file that does not load first:
+    it fails at once)."""
+    try:
+        timings = json.loads((out_dir / path.stem / "result.json").read_text())["timings_s"]
+        return float(timings["total"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    try:
+        data = read_problem_data(path)
+        return _KIND_WEIGHT.get(str(data.get("kind")), 1.0) * max(1, len(data.get("candidates", [])))
+    except ProblemError:
+        return float("inf")
+
+
+def _run_in_worker(path: Path, out_dir: Path, jobs: int, force: bool, cache_folder: str) -> Outcome:
+    from dualservo.validation.cache import RunCache
+
+    return run_problem(path, out_dir, jobs=jobs, progress=False, cache=RunCache(cache_folder), force=force)
+
+
+def run_problems(paths: list[Path], out_dir: Path, *, jobs: int = 1, side_by_side: bool = False,
+                 progress: bool = False, force: bool = False,
+                 started: Callable[[Path], None] | None = None) -> Iterator[Outcome]:
+    """Run the problem files, yielding each :class:`Outcome` as it finishes.
+
+    One after the other in this process, in the order given, sharing one
+    :class:`validation.cache.RunCache` (``started`` is told of each as it starts); or,
+    ``side_by_side``, up to ``jobs`` at once, each in a process of its own (longest
+    first, by an earlier run's time or the problem's kind), their sweeps each on up to
+    ``jobs`` workers, sharing the cache through a temporary folder, so that the
+    eigenvalues, margins and quantisation analysis of a candidate two problems share are
+    computed once (unless both reach it at the same moment). Either way every problem's
+    outputs are those a run of it alone writes."""
+    from dualservo.validation.cache import RunCache
+
+    if not side_by_side or jobs <= 1 or len(paths) <= 1:
+        cache = RunCache()
+        for path in paths:
+            if started is not None:
+                started(path)
+            yield run_problem(path, out_dir, jobs=jobs, progress=progress, cache=cache, force=force)
+        return
+    order = sorted(paths, key=lambda p: -_expected_seconds(p, out_dir))
+    with tempfile.TemporaryDirectory(prefix="dualservo-cache-") as folder:
+        pool = ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=_spawn(),
+                                   initializer=_worker_start)
+        try:
+            futures = [pool.submit(_run_in_worker, p, out_dir, jobs, force, folder) for p in order]
+            for future in as_completed(futures):
+                yield future.result()
+        finally:  # a failure or an interrupt does not wait for the problems not yet begun
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _worker_start() -> None:
+    """A problem worker's BLAS on one thread (its neighbours have the other cores:
+    OpenBLAS's threads spin on a busy machine, and plant_set_checks took 4x longer with
+    them); and it stops its sweep workers when it exits (an exiting process waits for
+    its children, and joblib keeps its idle ones for 300 s)."""
+    from multiprocessing.util import Finalize
+
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
+    Finalize(None, _stop_sweep_workers, exitpriority=100)  # before the wait for children
+
+
+def _stop_sweep_workers() -> None:
+    from joblib.externals.loky import get_reusable_executor
+
+    get_reusable_executor().shutdown(wait=True, kill_workers=True)
+
+
+def _spawn():
+    """A fresh interpreter for each worker (no fork of a process that holds BLAS and
+    numba threads)."""
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")
+
+
 def _ensure_plotly(out_dir: Path) -> None:
     target = out_dir / "plotly.min.js"
     src = plotly_js_path()
     if not target.exists() or target.stat().st_size != src.stat().st_size:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        tmp = out_dir / ".plotly.min.js.tmp"
-        shutil.copyfile(src, tmp)
-        tmp.replace(target)
+        atomic_write_bytes(target, src.read_bytes())  # problems run side by side may both write it
 
 
 def write_index(out_dir: Path, reused: frozenset[str] = frozenset()) -> None:

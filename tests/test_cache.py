@@ -46,3 +46,19 @@ def test_quantisation_key_follows_the_filters(built):
     assert key_of(other) != key
     assert key_of(doc, with_margins=False) != key
     assert key_of(doc, peak_sensitivity_limit_db=6.0) != key
+
+
+def test_a_folder_shares_results_between_caches(tmp_path):
+    """Two caches on one folder (the processes of one run) see each other's results,
+    as copies, and leave no partial file."""
+    import numpy as np
+
+    first, second = RunCache(tmp_path), RunCache(tmp_path)
+    key = ("stability", "abc", (1.0, 2.0), 1 / 39600)
+    first.put(key, {"radius": np.array([0.99, 0.98])})
+    got = second.get(key)
+    np.testing.assert_array_equal(got["radius"], [0.99, 0.98])
+    got["radius"][0] = 5.0
+    assert second.get(key)["radius"][0] == 0.99 and second.hits == 2
+    assert second.get(("stability", "other")) is None
+    assert [p.suffix for p in tmp_path.iterdir()] == [".pkl"]

@@ -63,3 +63,25 @@ def test_write_set_failure_keeps_old_files(tmp_path, monkeypatch):
         write_set(tmp_path, {"a.json": b"new", "b.json": b"new"})
     assert (tmp_path / "a.json").read_bytes() == b"old" and (tmp_path / "b.json").read_bytes() == b"old"
     assert sorted(os.listdir(tmp_path)) == ["a.json", "b.json"]
+
+
+def test_problems_side_by_side_write_what_one_by_one_writes(tmp_path, capsys):
+    """--jobs 2 runs the problems in processes of their own; the outputs are those of a
+    run one after the other, the summary in the order given, a bad file still exit 2."""
+    import json
+
+    bad = _bad(tmp_path, 'title = "x"\nkind = "nonsense"\n')
+    good = ROOT / "problems" / "seed_reproduction.toml"
+    outs = {}
+    for jobs in ("2", "1"):
+        out = tmp_path / f"out{jobs}"
+        assert main(["run", str(good), str(bad), "--out", str(out), "--jobs", jobs, "--quiet"]) == 2
+        captured = capsys.readouterr()
+        assert f"error: {bad}: " in captured.err and "Traceback" not in captured.err
+        assert captured.out.splitlines()[1].startswith("seed_reproduction")
+        doc = json.loads((out / "seed_reproduction" / "result.json").read_text())
+        doc.pop("timings_s")
+        outs[jobs] = doc
+        assert not (out / "bad_problem").exists()
+        assert not list(out.glob("**/.*.tmp")) and not list(out.glob(".plotly*"))
+    assert outs["2"] == outs["1"]

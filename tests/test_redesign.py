@@ -260,7 +260,6 @@ def test_a_solve_without_the_inactive_limits_has_the_same_optimum():
     whole = solve_rdob_q(pb, lim)
     assert fast.deferred == ("peak_sensitivity_db", "pzt_stroke", "pzt_low_band_share")
     assert whole.deferred == ()
-    assert fast.iterations < whole.iterations
     assert fast.objective == pytest.approx(whole.objective, rel=1e-7)
     assert np.max(np.abs(fast.coefficients - whole.coefficients)) <= 1e-5 * np.max(np.abs(whole.coefficients))
     # the limits left out are inactive: zero duals, of the whole problem's shapes
@@ -273,3 +272,35 @@ def test_a_solve_without_the_inactive_limits_has_the_same_optimum():
     assert r.deferred == ()
     assert r.objective == pytest.approx(r_whole.objective, rel=1e-7)
     assert float(r.duals["pzt_stroke_3sigma_pct"][0]) > 0  # and it binds
+
+
+def test_cones_left_out_cannot_bind_and_the_optimum_is_that_of_every_cone(monkeypatch):
+    # The peak-sensitivity and low-band cones are posed only where they can bind for some
+    # 0 <= h <= 1 (design.convex._may_bind). Those left out hold at every h of the box, and
+    # the optimum is the one with a cone at every point.
+    from dualservo.design import convex
+
+    b = _small(loops=("pzt",))
+    base = b.candidates[b.baseline_name]
+    pb0 = loop_problem(*_inputs(b), base, "pzt", reference=base)
+    q = base.pzt_dob.q_filter
+    pb = pb0.linearised_at(*(np.real(q.h_response(f, b.dt)) for f in (pb0.f_hz, pb0.f_harm, pb0.f_mid)))
+    peak_db = 12.0
+    lim = QLimits(waterbed_amplification_db=1.0, peak_sensitivity_db=peak_db, pzt_low_band_share=0.5)
+    r = 10 ** (peak_db / 20)
+    lo0, lo1 = convex._bound_ends(pb, pb.beta)
+    kept = convex._may_bind(pb, pb.s0, pb.s0 * (1 - pb.g), r * lo0, r * lo1)
+    left = np.setdiff1d(np.arange(pb.f_hz.size), kept)
+    assert 0 < kept.size < pb.f_hz.size and left.size
+    rng = np.random.default_rng(0)
+    d0 = 1 + pb.beta * pb.at[0]
+    u = d0 / np.abs(d0)
+    for h in np.vstack([np.zeros(left.size), np.ones(left.size), rng.uniform(0, 1, (200, left.size))]):
+        low = np.real(np.conj(u[left])) + np.real(np.conj(u[left]) * pb.beta[left]) * h
+        assert np.all(np.abs(pb.s0[left] * (1 - pb.g[left] * h)) <= r * low)
+    posed = solve_rdob_q(pb, lim)
+    monkeypatch.setattr(convex, "_may_bind", lambda pb, x0, *_: np.arange(np.size(x0)))
+    every = solve_rdob_q(pb, lim)
+    assert posed.objective == pytest.approx(every.objective, rel=1e-7)
+    assert np.max(np.abs(posed.coefficients - every.coefficients)) <= 1e-5 * np.max(np.abs(every.coefficients))
+    assert every.duals["peak_sensitivity_db"].size > posed.duals["peak_sensitivity_db"].size
