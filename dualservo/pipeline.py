@@ -88,6 +88,16 @@ def check_problem(path: str | Path) -> Built:
     return built
 
 
+def _kept(path: Path, out_dir: Path, digest: str | None) -> Outcome | None:
+    """The outcome of the earlier run whose outputs ``out_dir`` holds for ``path``, if
+    its inputs' digest is ``digest`` (:func:`dualservo.reuse.reusable`)."""
+    name = Path(path).stem
+    marker = reusable(out_dir / name, digest)
+    if marker is None:
+        return None
+    return Outcome(str(path), name, int(marker.get("status", 0)), [], list(marker.get("summary", [])), True)
+
+
 def _digest(path: Path, quantisation: bool) -> str | None:
     """The key of a run of ``path`` (:func:`dualservo.reuse.inputs_digest`); None for a
     file that does not load (the run reports it)."""
@@ -107,8 +117,8 @@ def run_problem(path: Path, out_dir: Path, *, jobs: int = 1, progress: bool = Fa
     t0 = time.perf_counter()
     name = Path(path).stem
     digest = _digest(Path(path), quantisation)
-    if not force and (marker := reusable(out_dir / name, digest)) is not None:
-        return Outcome(str(path), name, int(marker.get("status", 0)), [], list(marker.get("summary", [])), True)
+    if not force and (kept := _kept(path, out_dir, digest)) is not None:
+        return kept
     try:
         built = check_problem(path)
     except ProblemError as exc:
@@ -220,10 +230,20 @@ def run_problems(paths: list[Path], out_dir: Path, *, jobs: int = 1, side_by_sid
     first, by an earlier run's time or the problem's kind), their sweeps each on up to
     ``jobs`` workers, sharing the cache through a temporary folder, so that the
     eigenvalues, margins and quantisation analysis of a candidate two problems share are
-    computed once (unless both reach it at the same moment). Either way every problem's
-    outputs are those a run of it alone writes."""
+    computed once (unless both reach it at the same moment); a problem whose outputs an
+    earlier run left with the same inputs is kept without a process. Either way every
+    problem's outputs are those a run of it alone writes."""
     from dualservo.validation.cache import RunCache
 
+    if side_by_side and not force:  # what an earlier run left as it is needs no process
+        todo = []
+        for path in paths:
+            kept = _kept(path, out_dir, _digest(Path(path), True))
+            if kept is None:
+                todo.append(path)
+            else:
+                yield kept
+        paths = todo
     if not side_by_side or jobs <= 1 or len(paths) <= 1:
         cache = RunCache()
         for path in paths:

@@ -85,3 +85,10 @@ def test_problems_side_by_side_write_what_one_by_one_writes(tmp_path, capsys):
         assert not (out / "bad_problem").exists()
         assert not list(out.glob("**/.*.tmp")) and not list(out.glob(".plotly*"))
     assert outs["2"] == outs["1"]
+    # run again side by side: kept as they are, in this process
+    good_too = ROOT / "problems" / "seed_cases_rro.toml"
+    assert main(["run", str(good), str(good_too), "--out", str(tmp_path / "out2"), "--jobs", "2", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["run", str(good), str(good_too), "--out", str(tmp_path / "out2"), "--jobs", "2"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("reused ") == 2 and "finished" not in err
