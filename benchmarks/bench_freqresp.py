@@ -1,8 +1,8 @@
 """Frequency responses of state-space blocks: design.lti.freqresp (the Hessenberg
-form once, the elimination vectorised over the grid) against python-control's
-``StateSpace.__call__`` (SLICOT TB05AD, one call a frequency), the call a user would
-otherwise make; on the seed drive's plants and controllers and lightly damped 16- and
-56-state blocks (the second above design.lti.BATCHED_MAX_STATES: TB05AD both ways),
+form once, then the elimination in one compiled loop over the grid) against
+python-control's ``StateSpace.__call__`` (SLICOT TB05AD, one call a frequency), the
+call a user would otherwise make; on the seed drive's plants and controllers and
+lightly damped 16- and 56-state blocks (the MIMO LQG's loops have 20 to 54 states),
 each on a 3000-point grid. Prints each one's time, the ratio, and the largest
 difference relative to the response's size (one run, this machine, with its load
 average).

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import control
 import numpy as np
 import scipy.linalg as sla
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -71,56 +72,78 @@ def freqresp(sys: control.StateSpace, f_hz: ArrayLike) -> NDArray[np.complex128]
         out = np.broadcast_to(np.asarray(sys.D, complex), (f.size, ny, nu)).copy()
     else:
         z = np.exp(2j * np.pi * f * sys.dt)
-        batched = _batched_response(sys, z) if sys.nstates <= BATCHED_MAX_STATES else None
+        batched = _batched_response(sys, z)
         out = np.moveaxis(np.asarray(sys(z, squeeze=False, warn_infinite=False)), -1, 0) if batched is None else batched
     if ny == 1 and nu == 1:
         return out[:, 0, 0]
     return out
 
 
-# Systems up to this many states are evaluated the way SLICOT's TB05AD does it (A reduced
-# once to upper Hessenberg form H = Q^T A Q, then each (zI - H) X = Q^T B solved by
-# Gaussian elimination with partial pivoting between adjacent rows), with the
-# elimination vectorised over the grid instead of one library call per frequency;
-# larger ones go to python-control, which calls TB05AD once per frequency. The
-# vectorised elimination costs O(n) array operations a chunk of the grid: 3 to 13 times
-# faster than TB05AD on the drives' plants and controllers (5 to 14 states), as fast at
-# 20 states, slower above (benchmarks/bench_freqresp.py).
-BATCHED_MAX_STATES = 16
-_BATCH_ELEMENTS = 1 << 21  # complex entries of the chunk's (zI - H) matrices
+# Every block is evaluated the way SLICOT's TB05AD does it: A reduced once to upper
+# Hessenberg form H = Q^T A Q, then each (zI - H) X = Q^T B solved by Gaussian elimination
+# with partial pivoting between adjacent rows (O(n^2) a frequency), here in one compiled
+# loop over the grid (_hessenberg_solve) instead of one library call per frequency, as
+# python-control's StateSpace.__call__ makes them. 3 to 13 times faster on the drives'
+# plants and controllers, and on the MIMO LQG's 20- to 54-state loops
+# (benchmarks/bench_freqresp.py). A singular zI - H (a pole on the grid) goes to
+# python-control, which reports it as infinite.
 
 
 def _batched_response(sys: control.StateSpace, z: np.ndarray) -> np.ndarray | None:
     """``C (zI - A)^-1 B + D`` at every ``z``, ``(n_f, n_y, n_u)``; None where some
-    ``zI - A`` is singular or the result is not finite (a pole on the grid), which the
-    caller's TB05AD path reports as infinite."""
-    A = np.asarray(sys.A, float)
-    H, Q = sla.hessenberg(A, calc_q=True)
-    Bq = Q.T @ np.asarray(sys.B, float)
-    Cq = np.asarray(sys.C, float) @ Q
-    D = np.asarray(sys.D, float)
-    n = A.shape[0]
+    ``zI - A`` is singular or the result is not finite (a pole on the grid)."""
+    H, Q = sla.hessenberg(np.asarray(sys.A, float), calc_q=True)
+    Bq = np.ascontiguousarray(Q.T @ np.asarray(sys.B, float))
+    Cq = np.ascontiguousarray(np.asarray(sys.C, float) @ Q)
     out = np.empty((z.size, Cq.shape[0], Bq.shape[1]), complex)
-    step = max(1, _BATCH_ELEMENTS // (n * n))
-    idx = np.arange(n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for s in range(0, z.size, step):
-            zz = z[s : s + step]
-            M = np.broadcast_to(-H, (zz.size, n, n)).astype(complex)
-            M[:, idx, idx] += zz[:, None]
-            X = np.broadcast_to(Bq, (zz.size, *Bq.shape)).astype(complex)
-            for k in range(n - 1):  # eliminate the subdiagonal entry of column k
-                swap = np.abs(M[:, k + 1, k]) > np.abs(M[:, k, k])
-                if np.any(swap):
-                    M[swap, k : k + 2] = M[swap, k + 1 : k - 1 if k else None : -1]
-                    X[swap, k : k + 2] = X[swap, k + 1 : k - 1 if k else None : -1]
-                piv = M[:, k + 1, k] / M[:, k, k]
-                M[:, k + 1, k + 1 :] -= piv[:, None] * M[:, k, k + 1 :]
-                X[:, k + 1] -= piv[:, None] * X[:, k]
-            for k in range(n - 1, -1, -1):  # back substitution
-                X[:, k] = (X[:, k] - np.einsum("fj,fjm->fm", M[:, k, k + 1 :], X[:, k + 1 :])) / M[:, k, k][:, None]
-            out[s : s + step] = Cq @ X + D
-    return out if np.all(np.isfinite(out)) else None
+    ok = _hessenberg_solve(np.ascontiguousarray(H), Bq, Cq, np.ascontiguousarray(np.asarray(sys.D, float)),
+                           np.ascontiguousarray(z, complex), out)
+    return out if ok and np.all(np.isfinite(out)) else None
+
+
+@njit(cache=True)
+def _hessenberg_solve(H, B, C, D, z, out):  # pragma: no cover - compiled
+    """out[f] = C (z_f I - H)^-1 B + D with ``H`` upper Hessenberg: elimination of each
+    subdiagonal entry with the larger of the two rows as pivot, then back substitution;
+    False at the first zero pivot (a singular ``z_f I - H``)."""
+    n, nu, ny = H.shape[0], B.shape[1], C.shape[0]
+    M = np.empty((n, n), np.complex128)
+    X = np.empty((n, nu), np.complex128)
+    for f in range(z.size):
+        for i in range(n):
+            for j in range(n):
+                M[i, j] = -H[i, j]
+            M[i, i] += z[f]
+            for m in range(nu):
+                X[i, m] = B[i, m]
+        for k in range(n - 1):
+            if abs(M[k + 1, k]) > abs(M[k, k]):
+                for j in range(k, n):
+                    M[k, j], M[k + 1, j] = M[k + 1, j], M[k, j]
+                for m in range(nu):
+                    X[k, m], X[k + 1, m] = X[k + 1, m], X[k, m]
+            if M[k, k] == 0:
+                return False
+            piv = M[k + 1, k] / M[k, k]
+            for j in range(k + 1, n):
+                M[k + 1, j] -= piv * M[k, j]
+            for m in range(nu):
+                X[k + 1, m] -= piv * X[k, m]
+        if M[n - 1, n - 1] == 0:
+            return False
+        for k in range(n - 1, -1, -1):
+            for m in range(nu):
+                acc = X[k, m]
+                for j in range(k + 1, n):
+                    acc -= M[k, j] * X[j, m]
+                X[k, m] = acc / M[k, k]
+        for y in range(ny):
+            for m in range(nu):
+                acc = D[y, m] + 0j
+                for i in range(n):
+                    acc += C[y, i] * X[i, m]
+                out[f, y, m] = acc
+    return True
 
 
 def zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:

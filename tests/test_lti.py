@@ -1,5 +1,5 @@
-"""design.lti.freqresp: the grid-vectorised Hessenberg solve against an exact modal
-formula and against python-control's TB05AD path, on lightly damped systems."""
+"""design.lti.freqresp: the compiled Hessenberg solve against an exact modal formula
+and against python-control's TB05AD path, on lightly damped systems."""
 
 import control
 import numpy as np
@@ -41,10 +41,9 @@ def _rotated_modal(n_modes: int, radius: float, seed: int):
     return sys, exact, theta
 
 
-@pytest.mark.parametrize("n_modes, radius", [(3, 0.9999), (6, 0.999), (8, 0.99995)])
+@pytest.mark.parametrize("n_modes, radius", [(3, 0.9999), (8, 0.999), (27, 0.99995), (100, 0.9999)])
 def test_batched_response_matches_modal_formula_and_tb05ad(n_modes, radius):
     sys, exact, theta = _rotated_modal(n_modes, radius, seed=n_modes)
-    assert sys.nstates <= lti.BATCHED_MAX_STATES
     # a log grid with every resonance on it (the peaks are where accuracy is lost)
     f = np.sort(np.concatenate([np.geomspace(1.0, 0.49 / DT, 2000), theta / (2 * np.pi * DT)]))
     z = np.exp(2j * np.pi * f * DT)
@@ -64,12 +63,3 @@ def test_pole_on_the_grid_is_infinite_as_in_tb05ad():
     assert not np.isfinite(got[0])
     z = np.exp(2j * np.pi * np.array([10.0, 100.0]) * DT)
     np.testing.assert_allclose(got[1:], 1 / (z - 1) ** 2, rtol=1e-10)
-
-
-def test_large_systems_take_tb05ad():
-    sys, exact, _ = _rotated_modal(lti.BATCHED_MAX_STATES // 2 + 2, 0.999, seed=3)
-    assert sys.nstates > lti.BATCHED_MAX_STATES
-    f = np.geomspace(10.0, 15000.0, 50)
-    got = lti.freqresp(sys, f)
-    ref = exact(np.exp(2j * np.pi * f * DT))
-    assert np.max(np.abs(got - ref) / np.max(np.abs(ref), axis=(1, 2), keepdims=True)) < 1e-9
