@@ -62,9 +62,11 @@ def freqresp(sys: control.StateSpace, f_hz: ArrayLike) -> NDArray[np.complex128]
     Returns
     -------
     H : ndarray, shape (n_f,) for SISO, (n_f, n_y, n_u) otherwise
-        Complex response, evaluated in state space by python-control (SLICOT's
-        Hessenberg-based ``TB05AD``), never through transfer-function polynomials, so
-        lightly damped resonances of high-order loops keep their accuracy.
+        Complex response, evaluated in state space by SLICOT ``TB05AD``'s algorithm
+        (Hessenberg form, then a pivoted solve a frequency, compiled:
+        :func:`_hessenberg_solve`; python-control's ``TB05AD`` call where ``zI - A`` is
+        singular), never through transfer-function polynomials, so lightly damped
+        resonances of high-order loops keep their accuracy.
     """
     f = np.atleast_1d(np.asarray(f_hz, dtype=float))
     ny, nu = np.shape(sys.D)
