@@ -288,29 +288,9 @@ def _ss_filter(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: float, u: np.ndar
     (``A`` in compressed rows). A transfer-function form (``lfilter``) of these filters,
     with poles within 2e-5 of z = 1 at ``T_s/20``, loses 10 % of the rotational
     vibration to rounding."""
-    return _ss_filter_csr(*_csr(A), np.ascontiguousarray(B, dtype=float), np.ascontiguousarray(C, dtype=float),
-                          float(D), np.ascontiguousarray(u, dtype=float))
-
-
-@njit(cache=True, nogil=True)
-def _ss_filter_csr(ptr, cols, vals, B, C, D, u):  # pragma: no cover - compiled
-    n = B.size
-    x = np.zeros(n)
-    t = np.zeros(n)
-    y = np.empty(u.size)
-    for j in range(u.size):
-        acc = D * u[j]
-        for i in range(n):
-            acc += C[i] * x[i]
-        y[j] = acc
-        for i in range(n):
-            s = B[i] * u[j]
-            for p in range(ptr[i], ptr[i + 1]):
-                s += vals[p] * x[cols[p]]
-            t[i] = s
-        for i in range(n):
-            x[i] = t[i]
-    return y
+    C = np.ascontiguousarray(np.reshape(C, (1, -1)), dtype=float)  # one output: the lifted replay with M = 1
+    return _replay_csr(*_csr(A), np.ascontiguousarray(B, dtype=float), C, np.array([float(D)]),
+                       np.ascontiguousarray(u, dtype=float))
 
 
 def modal_response(plant: ModalPlant, u: np.ndarray, h: float) -> np.ndarray:
