@@ -161,28 +161,36 @@ class DualStageDesign:
         """Controller frequency responses on ``f_hz`` (RDOBs in closed form):
         ``cv`` (``C_v`` or ``C_v,eq``), ``cm``, ``pm_hat``; ``cv0``, ``cm0`` without RDOBs."""
         f = np.asarray(f_hz, float)
-        cv0 = freqresp(self.bare_controller("vcm"), f)
-        out = {"cv0": cv0, "cv": cv0 if self.vcm_dob is None else self.vcm_dob.equivalent_response(cv0, f, self.dt)}
+        cv0, cv = self._controller_response("vcm", f)
+        out = {"cv0": cv0, "cv": cv}
         if self.dual_stage:
-            cm0 = freqresp(self.bare_controller("pzt"), f)
-            out["cm0"] = cm0
-            out["cm"] = cm0 if self.pzt_dob is None else self.pzt_dob.equivalent_response(cm0, f, self.dt)
+            out["cm0"], out["cm"] = self._controller_response("pzt", f)
             out["pm_hat"] = freqresp(self.pm_hat, f)
         return out
+
+    def _controller_response(self, loop: Literal["vcm", "pzt"], f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One loop's controller on ``f``: without its RDOB, and with it (eq. (29) / (34))."""
+        c0 = freqresp(self.bare_controller(loop), f)
+        dob = self.dob(loop)
+        return c0, (c0 if dob is None else dob.equivalent_response(c0, f, self.dt))
 
     def loop_functions(
         self, vcm_plant: control.StateSpace, pzt_plant: control.StateSpace | None
     ) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray] | None]:
         """``f -> L_vcm(f)`` and ``f -> L_pzt(f)``, RDOBs evaluated in closed form."""
 
+        # Each loop's function evaluates its own controller only (a margin search calls
+        # them thousands of times on a few points).
         def lv(f: np.ndarray) -> np.ndarray:
-            return self.responses(f)["cv"] * freqresp(vcm_plant, f)
+            f = np.asarray(f, float)
+            return self._controller_response("vcm", f)[1] * freqresp(vcm_plant, f)
 
         if not self.dual_stage or pzt_plant is None:
             return lv, None
 
         def lm(f: np.ndarray) -> np.ndarray:
-            return self.responses(f)["cm"] * freqresp(pzt_plant, f)
+            f = np.asarray(f, float)
+            return self._controller_response("pzt", f)[1] * freqresp(pzt_plant, f)
 
         return lv, lm
 

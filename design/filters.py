@@ -158,13 +158,31 @@ class ZeroPhaseFilter:
     def response(self, f_hz: np.ndarray, dt: float) -> np.ndarray:
         """``q(e^{jw}, e^{-jw})`` (complex; real for an exactly zero-phase filter)."""
         w = 2 * np.pi * np.asarray(f_hz, float) * dt
-        _, hc = sig.freqz(self.b, self.a, worN=w)
-        _, hf = sig.freqz(self.fir, [1.0], worN=w)
+        hc = _freqz(self.b, self.a, w)
+        hf = _freqz(self.fir, np.ones(1), w)
         return hc * hf * np.exp(1j * w * self.advance)
 
     def delayed_causal(self) -> tuple[np.ndarray, np.ndarray]:
         """``(num, den)`` of the causal filter ``z^-advance q`` in powers of ``z^-1``."""
         return np.convolve(self.b, self.fir), np.asarray(self.a, float)
+
+
+def _freqz(b: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``b(e^-jw) / a(e^-jw)``: :func:`scipy.signal.freqz` on the frequencies ``w``
+    [rad/sample], its operations in its order (bit for bit, ``tests/test_filters.py``)
+    without its array-API dispatch, which cost 80 % of its time on the few points a
+    margin search asks for."""
+    zm1 = np.exp(-1j * (2 * np.pi * np.atleast_1d(np.asarray(w, float)) / (2 * np.pi)))  # freqz's w * 2 pi / fs
+    return _horner(np.asarray(b, float), zm1) / _horner(np.asarray(a, float), zm1)
+
+
+def _horner(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``sum_k c[k] x^k`` by Horner's rule from the last coefficient (numpy's polyval
+    order, as :func:`scipy.signal.freqz` evaluates it)."""
+    h = np.broadcast_to(np.asarray(c[-1], x.dtype), x.shape)
+    for ck in c[-2::-1]:
+        h = ck + h * x
+    return h
 
 
 def zero_phase_lowpass(n0: int) -> ZeroPhaseFilter:

@@ -88,7 +88,8 @@ def judge_candidates(built: Built, designs: dict[str, DualStageDesign], timings:
     constraints = {name: candidate_constraints(limits, ev, extra.get(name)) for name, ev in evals.items()}
     t = time.perf_counter()
     simulated = {name: {k: m.nrpe_3sigma_pct for k, m in ev.metrics.items()} for name, ev in evals.items()}
-    checks = plant_set_checks(designs, built.cases, built.dt, built.disturbances, p.timing.sectors, simulated)
+    checks = plant_set_checks(designs, built.cases, built.dt, built.disturbances, p.timing.sectors, simulated,
+                              cache=cache)
     timings["plant_set_checks"] = time.perf_counter() - t
     candidates = [candidate_record(c.name, c.role, evals[c.name], margins[c.name], constraints[c.name],
                                    worst_margins=checks[c.name][0], flags=checks[c.name][1])

@@ -62,3 +62,52 @@ def test_a_folder_shares_results_between_caches(tmp_path):
     assert second.get(key)["radius"][0] == 0.99 and second.hits == 2
     assert second.get(("stability", "other")) is None
     assert [p.suffix for p in tmp_path.iterdir()] == [".pkl"]
+
+
+def test_problems_reuse_a_shared_candidates_evaluation_and_checks():
+    """A candidate another problem of the run judged on the same cases and disturbance
+    realisation is reused under its new name, equal to computing it afresh; another
+    realisation, or other cases, computes it again. The worst margins and H2 limits
+    likewise (they depend on no realisation)."""
+    import dataclasses
+
+    import numpy as np
+
+    from dualservo.build import build
+    from dualservo.problem import load_problem
+    from dualservo.validation.disturbances import generate
+    from dualservo.validation.margin_checks import plant_set_checks
+    from dualservo.validation.study import evaluate_candidate
+
+    from .conftest import ROOT
+
+    b = build(load_problem(ROOT / "problems" / "seed_cases.toml"))
+    design, cases = b.candidates["dual_stage_rdob"], tuple(b.cases[:2])
+    dist = generate(b.disturbances, b.dt, 6 * 220, period=220)
+    kw = dict(period=220, stroke_limit_track=0.197, saturate=True)
+
+    def run(name, cache, cases=cases, dist=dist):
+        return evaluate_candidate(name, design, cases, dist, cache=cache, **kw)
+
+    alone = run("first", None)
+    cache = RunCache()
+    first = run("first", cache)
+    hits = cache.hits
+    again = run("again", cache)
+    assert cache.hits == hits + 1 and again.name == "again" and again.sim_seconds == 0.0
+    for ev in (first, again):
+        assert ev.metrics == alone.metrics and ev.stability == alone.stability
+        np.testing.assert_array_equal(ev.recorded["pes"], alone.recorded["pes"])
+    other = generate(dataclasses.replace(b.disturbances, seed=b.disturbances.seed + 1), b.dt, 6 * 220, period=220)
+    hits = cache.hits
+    assert run("other", cache, dist=other).metrics != alone.metrics
+    run("fewer", cache, cases=cases[:1])
+    assert cache.hits == hits + 3  # their cases' eigenvalues (2 + 1) only: no evaluation reused
+
+    simulated = {"dual_stage_rdob": {k: m.nrpe_3sigma_pct for k, m in alone.metrics.items()}}
+    want = plant_set_checks({"dual_stage_rdob": design}, cases, b.dt, b.disturbances, 220, simulated)
+    cache = RunCache()
+    for _ in range(2):
+        assert plant_set_checks({"dual_stage_rdob": design}, cases, b.dt, b.disturbances, 220, simulated,
+                                cache=cache) == want
+    assert cache.hits == 2  # the worst margins and the H2 limits, the second time

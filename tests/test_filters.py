@@ -101,3 +101,22 @@ def test_zero_phase_product_borrows_both_advances():
     assert q.advance == 3 + bp.advance
     f = np.array([100.0, 2000.0, 9000.0])
     np.testing.assert_allclose(q.response(f, DT), q0.response(f, DT) * bp.response(f, DT), rtol=1e-10)
+
+
+def test_filter_responses_are_scipy_freqz_bit_for_bit():
+    # ZeroPhaseFilter.response evaluates freqz's operations itself (a margin search calls
+    # it thousands of times on a few points); every bit must be freqz's.
+    import scipy.signal as sig
+
+    from dualservo.design.filters import _freqz
+
+    rng = np.random.default_rng(7)
+    bp = zero_phase_bandpass(2, 720.0, 3600.0, DT, max_advance=217)
+    cases = [(bp.b, bp.a), (bp.fir, np.ones(1)), (np.array([0.25]), np.array([1.0, -0.5]))]
+    cases += [(rng.standard_normal(rng.integers(1, 400)), np.r_[1.0, 0.3 * rng.standard_normal(rng.integers(0, 9))])
+              for _ in range(20)]
+    for w in (np.array(0.3), rng.uniform(0, np.pi, 7), np.linspace(0, np.pi, 4001)):
+        for b, a in cases:
+            got, want = _freqz(b, a, w), sig.freqz(b, a, worN=w)[1]
+            assert got.shape == want.shape
+            assert np.array_equal(got.view(float), want.view(float), equal_nan=True)

@@ -2,7 +2,10 @@
 
 Problems that share candidates and plant sets (the two seed_cases problems differ only
 in their disturbances) then pay once for what does not depend on the disturbances: the
-closed-loop eigenvalues, the margins, the coefficient-quantisation analysis.
+closed-loop eigenvalues, the margins and worst margins over the plant set, the cases'
+H2 limits, the coefficient-quantisation analysis; and problems that also share the
+disturbance realisation (the redesign problems' baseline) for the whole evaluation,
+simulation included.
 
 When a run's problems go to several processes (``dualservo run`` with ``--jobs`` above
 one and more than one problem), the processes share one :class:`RunCache` through a

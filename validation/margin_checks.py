@@ -12,7 +12,8 @@ whether the finer grid removes the cause (the grid) or not (the design or the mo
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -22,8 +23,10 @@ from dualservo.design.h2 import lqg_closed_loop_variance
 from dualservo.design.margin_set import margin_set, plant_set_responses
 from dualservo.design.plants import PlantCase, discretize
 from dualservo.validation.bounds import benchmark_generalized_plant, nrro_h2_limit
+from dualservo.validation.cache import RunCache
 from dualservo.validation.disturbances import DisturbanceModel
 from dualservo.validation.spectral import nrro_weight
+from dualservo.validation.stability import design_digest
 
 __all__ = ["SEED_SCATTER_PCT", "PREDICTION_TOLERANCE", "worst_margins", "predicted_nrpe", "case_h2_limits",
            "prediction_flags", "plant_set_checks"]
@@ -104,21 +107,30 @@ def prediction_flags(design: DualStageDesign, cases: Sequence[PlantCase], dt: fl
 
 
 def plant_set_checks(designs: dict[str, DualStageDesign], cases: Sequence[PlantCase], dt: float,
-                     model: DisturbanceModel, period: int, simulated: dict[str, dict[str, float]]
-                     ) -> dict[str, tuple[dict, list[str]]]:
+                     model: DisturbanceModel, period: int, simulated: dict[str, dict[str, float]],
+                     cache: RunCache | None = None) -> dict[str, tuple[dict, list[str]]]:
     """``(worst_margins, flags)`` of every candidate (``simulated``: by candidate, its
     simulated NRPE3σ [%TP] by case). The H2 limits once for the problem, of each stage
     count present; no NRRO source, or no sensor noise (the H2 limit is then not finite):
-    no prediction flags."""
+    no prediction flags. ``cache`` shares the worst margins and the H2 limits (neither
+    depends on the simulation) with the run's other problems on the same plant set."""
     out: dict[str, tuple[dict, list[str]]] = {}
     nrro = {"sensor_noise", "force", "flutter"} & set(model.sources)
     can_flag = bool(nrro) and "sensor_noise" in model.sources and model.sensor_noise.sigma > 0
+    cases = tuple(cases)
     limits: dict[bool, np.ndarray] = {}
     for name, d in designs.items():
         flags: list[str] = []
         if can_flag:
             if d.dual_stage not in limits:
-                limits[d.dual_stage] = case_h2_limits(cases, dt, model, dual=d.dual_stage)
+                limits[d.dual_stage] = _cached(cache, ("case_h2_limits", cases, dt, model, d.dual_stage),
+                                               lambda d=d: case_h2_limits(cases, dt, model, dual=d.dual_stage))
             flags = prediction_flags(d, cases, dt, model, period, simulated.get(name, {}), limits[d.dual_stage])
-        out[name] = (worst_margins(d, cases, dt), flags)
+        margins = _cached(cache, ("worst_margins", design_digest(d), cases, dt),
+                          lambda d=d: worst_margins(d, cases, dt))
+        out[name] = (margins, flags)
     return out
+
+
+def _cached(cache: RunCache | None, key: tuple, compute: Callable[[], Any]) -> Any:
+    return compute() if cache is None else cache.get_or_compute(key, compute)

@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.plants import PlantCase, discretize
-from dualservo.validation.cache import RunCache
+from dualservo.validation.cache import RunCache, key_digest
 from dualservo.validation.disturbances import DisturbanceModel, Disturbances, FlutterMode, generate
 from dualservo.validation.engine import SimulationResult, simulate
 from dualservo.validation.metrics import PesMetrics, case_metrics, worst_case
@@ -30,7 +30,7 @@ from dualservo.validation.sampled_data import (
     simulate_subsampled,
     substep_metrics,
 )
-from dualservo.validation.stability import CaseStability, stability_sweep
+from dualservo.validation.stability import CaseStability, design_digest, stability_sweep
 
 __all__ = ["SHARD_CASES", "CandidateEvaluation", "disturbance_model", "evaluate_candidate", "make_disturbances",
            "pes_spectra", "Spectra",
@@ -258,7 +258,32 @@ def evaluate_candidate(
         the problems in ``problems/`` one compiled call.
     track_pitch_nm : float, optional
         The drive's track pitch [nm], for the nm figures of a sampled-data evaluation.
+
+    With a ``cache``, an evaluation of the same design (:func:`design_digest`) on the
+    same cases and disturbance realisation that another problem of the run made is
+    reused under this name, its ``sim_seconds`` 0 (nothing simulated here).
     """
+    digest = key_digest(dist) if cache is not None else None
+    if cache is None or digest is None:
+        return _evaluate(name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
+                         saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases,
+                         track_pitch_nm=track_pitch_nm)
+    key = ("evaluation", design_digest(design), tuple(cases), digest, period, stroke_limit_track, saturate, shard_cases,
+           track_pitch_nm)
+    hit = cache.get(key)
+    if hit is not None:
+        return replace(hit, name=name, sim_seconds=0.0)
+    ev = _evaluate(name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
+                   saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases, track_pitch_nm=track_pitch_nm)
+    cache.put(key, ev)
+    return ev
+
+
+def _evaluate(name: str, design: DualStageDesign, cases: tuple[PlantCase, ...],
+              dist: Disturbances | SubsampledDisturbances, *, period: int, stroke_limit_track: float,
+              saturate: bool, jobs: int, cache: RunCache | None, shard_cases: int,
+              track_pitch_nm: float | None) -> CandidateEvaluation:
+    """:func:`evaluate_candidate` without its reuse."""
     dt = dist.dt
     stab = stability_sweep(design, cases, dt, jobs=jobs, cache=cache)
     ev = CandidateEvaluation(name, stab)
