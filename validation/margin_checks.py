@@ -13,6 +13,7 @@ whether the finer grid removes the cause (the grid) or not (the design or the mo
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -124,10 +125,9 @@ def plant_set_checks(designs: dict[str, DualStageDesign], cases: Sequence[PlantC
         if can_flag:
             if d.dual_stage not in limits:
                 limits[d.dual_stage] = _cached(cache, ("case_h2_limits", cases, dt, model, d.dual_stage),
-                                               lambda d=d: case_h2_limits(cases, dt, model, dual=d.dual_stage))
+                                               partial(case_h2_limits, cases, dt, model, dual=d.dual_stage))
             flags = prediction_flags(d, cases, dt, model, period, simulated.get(name, {}), limits[d.dual_stage])
-        margins = _cached(cache, ("worst_margins", design_digest(d), cases, dt),
-                          lambda d=d: worst_margins(d, cases, dt))
+        margins = _cached(cache, ("worst_margins", design_digest(d), cases, dt), partial(worst_margins, d, cases, dt))
         out[name] = (margins, flags)
     return out
 
