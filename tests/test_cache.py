@@ -111,3 +111,38 @@ def test_problems_reuse_a_shared_candidates_evaluation_and_checks():
         assert plant_set_checks({"dual_stage_rdob": design}, cases, b.dt, b.disturbances, 220, simulated,
                                 cache=cache) == want
     assert cache.hits == 2  # the worst margins and the H2 limits, the second time
+
+
+def _claim_then(folder, key, value, started):
+    """A second process of a run: claims ``key``, says so, and after a while puts
+    ``value`` (or, None, ends without it)."""
+    import time
+
+    cache = RunCache(folder)
+    assert cache.claim(key)
+    started.set()
+    time.sleep(0.5)
+    if value is not None:
+        cache.put(key, value)
+
+
+def test_a_claimed_result_is_waited_for_not_computed_twice(tmp_path):
+    """While another process computes a key it claimed, this one waits for its value;
+    when that process ends without it, this one computes it."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    for key, value in ((("stability", "waited"), {"radius": 0.99}), (("stability", "abandoned"), None)):
+        started = ctx.Event()
+        child = ctx.Process(target=_claim_then, args=(str(tmp_path), key, value, started))
+        child.start()
+        assert started.wait(60)
+        cache = RunCache(tmp_path)
+        assert not cache.claim(key)
+        calls: list[int] = []
+        got = cache.get_or_compute(key, lambda calls=calls: calls.append(1) or {"radius": 0.5})
+        child.join(60)
+        if value is None:
+            assert calls == [1] and got == {"radius": 0.5}
+        else:
+            assert calls == [] and got == value

@@ -85,15 +85,32 @@ def stability_sweep(
             if hit is not None:
                 found[i] = hit
     todo = [i for i in range(len(cases)) if i not in found]
-    if todo:
-        if jobs > 1 and len(todo) > 1:
-            res = Parallel(n_jobs=jobs)(delayed(_one)(design, cases[i], dt) for i in todo)
+
+    def compute(idx: list[int]) -> None:
+        if jobs > 1 and len(idx) > 1:
+            res = Parallel(n_jobs=jobs)(delayed(_one)(design, cases[i], dt) for i in idx)
         else:
-            res = [_one(design, cases[i], dt) for i in todo]
-        for i, r in zip(todo, res):
-            r = CaseStability(cases[i].label, r.spectral_radius, r.states, r.note)
-            found[i] = r
+            res = [_one(design, cases[i], dt) for i in idx]
+        for i, r in zip(idx, res):
+            found[i] = CaseStability(cases[i].label, r.spectral_radius, r.states, r.note)
             if cache is not None:
-                cache.put(keys[i], r)
+                cache.put(keys[i], found[i])
+
+    # The cases another process of the run is computing are waited for, not computed twice.
+    theirs = [] if cache is None else [i for i in todo if not cache.claim(keys[i])]
+    mine = [i for i in todo if i not in theirs]
+    try:
+        compute(mine)
+    except BaseException:
+        for i in mine:
+            if cache is not None and i not in found:
+                cache.release(keys[i])
+        raise
+    if cache is not None and theirs:
+        for i in theirs:
+            hit = cache.wait(keys[i])
+            if hit is not None:
+                found[i] = hit
+        compute([i for i in theirs if i not in found])  # their process ended without them
     return tuple(CaseStability(c.label, found[i].spectral_radius, found[i].states, found[i].note)
                  for i, c in enumerate(cases))

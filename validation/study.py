@@ -271,10 +271,17 @@ def evaluate_candidate(
     key = ("evaluation", design_digest(design), tuple(cases), digest, period, stroke_limit_track, saturate, shard_cases,
            track_pitch_nm)
     hit = cache.get(key)
+    if hit is None and not cache.claim(key):
+        hit = cache.wait(key)  # another problem of the run is evaluating it
     if hit is not None:
         return replace(hit, name=name, sim_seconds=0.0)
-    ev = _evaluate(name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
-                   saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases, track_pitch_nm=track_pitch_nm)
+    try:
+        ev = _evaluate(name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
+                       saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases,
+                       track_pitch_nm=track_pitch_nm)
+    except BaseException:
+        cache.release(key)
+        raise
     cache.put(key, ev)
     return ev
 
