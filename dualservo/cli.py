@@ -128,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("problems", nargs="*", help="problem files (default: problems/*.toml)")
     run.add_argument("--out", default="reports", help="output folder (default: reports/)")
     run.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                     help="processes: up to N problems side by side, each one's sweeps on up to N workers "
-                     "(default: all cores)")
+                     help="processes: up to N problems side by side (each one's sweeps in its own process), "
+                     "or one problem's sweeps on up to N workers (default: all cores)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
     run.add_argument("--force", action="store_true",
                      help="recompute every problem, even one whose inputs are those of its outputs")

@@ -227,10 +227,10 @@ def run_problems(paths: list[Path], out_dir: Path, *, jobs: int = 1, side_by_sid
     One after the other in this process, in the order given, sharing one
     :class:`validation.cache.RunCache` (``started`` is told of each as it starts); or,
     ``side_by_side``, up to ``jobs`` at once, each in a process of its own (longest
-    first, by an earlier run's time or the problem's kind), their sweeps each on up to
-    ``jobs`` workers, sharing the cache through a temporary folder, so that the
-    eigenvalues, margins and quantisation analysis of a candidate two problems share are
-    computed once (unless both reach it at the same moment); a problem whose outputs an
+    first, by an earlier run's time or the problem's kind), its sweeps in that process,
+    sharing the cache through a temporary folder, so that the eigenvalues, margins,
+    evaluations and quantisation analysis two problems share are computed once (one
+    process claims a result, the others wait for it); a problem whose outputs an
     earlier run left with the same inputs is kept without a process. Either way every
     problem's outputs are those a run of it alone writes."""
     from dualservo.validation.cache import RunCache
@@ -256,7 +256,10 @@ def run_problems(paths: list[Path], out_dir: Path, *, jobs: int = 1, side_by_sid
         pool = ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=_spawn(),
                                    initializer=_worker_start)
         try:
-            futures = [pool.submit(_run_in_worker, p, out_dir, jobs, force, folder) for p in order]
+            # Each problem's sweeps run in its own process, one at a time: the other cores have
+            # the other problems (two sweep workers a problem kept four processes busy on two
+            # cores, and the 13 problems took 213 s against 182 s so, warm, from no results).
+            futures = [pool.submit(_run_in_worker, p, out_dir, 1, force, folder) for p in order]
             for future in as_completed(futures):
                 yield future.result()
         finally:  # a failure or an interrupt does not wait for the problems not yet begun
