@@ -12,11 +12,11 @@ near the unit circle. One run, this machine, one BLAS thread, with its load aver
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 import scipy.linalg as sla
+from bench_freqresp import best_of  # beside this script (sys.path[0])
 from threadpoolctl import threadpool_limits
 
 from dualservo.build import build
@@ -25,16 +25,6 @@ from dualservo.design.plants import discretize
 from dualservo.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def best_of(fun, repeat: int = 3) -> float:
-    """Least wall time [s] of ``repeat`` calls."""
-    out = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fun()
-        out.append(time.perf_counter() - t)
-    return min(out)
 
 
 def main() -> None:
@@ -51,9 +41,9 @@ def main() -> None:
             delay = int(np.sum((nz.sum(axis=1) == 1) & (np.abs(A).sum(axis=1) == 1.0)))
             lam = sla.eigvals(A)
             R = rng.standard_normal(A.shape)
-            t_eig = best_of(lambda A=A: spectral_radius(A))
-            t_hess = best_of(lambda A=A: sla.hessenberg(A, check_finite=False))
-            t_rand = best_of(lambda R=R: spectral_radius(R))
+            t_eig = best_of(lambda A=A: spectral_radius(A), 3)
+            t_hess = best_of(lambda A=A: sla.hessenberg(A, check_finite=False), 3)
+            t_rand = best_of(lambda R=R: spectral_radius(R), 3)
             print(f"{case.label:<28} {A.shape[0]:>6} {delay:>10} {t_eig:>9.3f} {t_hess:>14.3f} {t_rand:>16.3f} "
                   f"{int(np.sum(np.abs(lam) > 0.95)):>12} {spectral_radius(A):>10.6f}")
 
