@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 
 import numpy as np
 from joblib import Parallel, delayed
@@ -252,7 +253,7 @@ def evaluate_candidate(
     jobs : int
         Parallel joblib workers for the stability sweep and the simulation shards.
     cache : RunCache, optional
-        Cache of the stability sweep.
+        The run's cache: the stability sweep's cases, and the whole evaluation (below).
     shard_cases : int
         Cases per simulation shard (:func:`simulate_in_shards`); the default keeps
         the problems in ``problems/`` one compiled call.
@@ -263,27 +264,21 @@ def evaluate_candidate(
     same cases and disturbance realisation that another problem of the run made is
     reused under this name, its ``sim_seconds`` 0 (nothing simulated here).
     """
-    digest = key_digest(dist) if cache is not None else None
+    run = partial(_evaluate, name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
+                  saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases, track_pitch_nm=track_pitch_nm)
+    digest = None if cache is None else key_digest(dist)
     if cache is None or digest is None:
-        return _evaluate(name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
-                         saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases,
-                         track_pitch_nm=track_pitch_nm)
+        return run()
     key = ("evaluation", design_digest(design), tuple(cases), digest, period, stroke_limit_track, saturate, shard_cases,
            track_pitch_nm)
-    hit = cache.get(key)
-    if hit is None and not cache.claim(key):
-        hit = cache.wait(key)  # another problem of the run is evaluating it
-    if hit is not None:
-        return replace(hit, name=name, sim_seconds=0.0)
-    try:
-        ev = _evaluate(name, design, cases, dist, period=period, stroke_limit_track=stroke_limit_track,
-                       saturate=saturate, jobs=jobs, cache=cache, shard_cases=shard_cases,
-                       track_pitch_nm=track_pitch_nm)
-    except BaseException:
-        cache.release(key)
-        raise
-    cache.put(key, ev)
-    return ev
+    computed: list[CandidateEvaluation] = []
+
+    def compute() -> CandidateEvaluation:
+        computed.append(run())
+        return computed[0]
+
+    ev = cache.get_or_compute(key, compute)  # or another problem's, under its name
+    return ev if computed else replace(ev, name=name, sim_seconds=0.0)
 
 
 def _evaluate(name: str, design: DualStageDesign, cases: tuple[PlantCase, ...],
