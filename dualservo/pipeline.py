@@ -269,20 +269,10 @@ def run_problems(paths: list[Path], out_dir: Path, *, jobs: int = 1, side_by_sid
 def _worker_start() -> None:
     """A problem worker's BLAS on one thread (its neighbours have the other cores:
     OpenBLAS's threads spin on a busy machine, and plant_set_checks took 4x longer with
-    them); and it stops its sweep workers when it exits (an exiting process waits for
-    its children, and joblib keeps its idle ones for 300 s)."""
-    from multiprocessing.util import Finalize
-
+    them). Its sweeps run in it (``jobs`` 1), so it starts no joblib workers to stop."""
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1, user_api="blas")
-    Finalize(None, _stop_sweep_workers, exitpriority=100)  # before the wait for children
-
-
-def _stop_sweep_workers() -> None:
-    from joblib.externals.loky import get_reusable_executor
-
-    get_reusable_executor().shutdown(wait=True, kill_workers=True)
 
 
 def _spawn():
