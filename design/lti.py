@@ -9,6 +9,7 @@ shift register.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -84,11 +85,12 @@ def freqresp(sys: control.StateSpace, f_hz: ArrayLike) -> NDArray[np.complex128]
 # Every block is evaluated the way SLICOT's TB05AD does it: A reduced once to upper
 # Hessenberg form H = Q^T A Q, then each (zI - H) X = Q^T B solved by Gaussian elimination
 # with partial pivoting between adjacent rows (O(n^2) a frequency), here in one compiled
-# loop over the grid (_hessenberg_solve) instead of one library call per frequency, as
-# python-control's StateSpace.__call__ makes them. 3 to 13 times faster on the drives'
-# plants and controllers, and on the MIMO LQG's 20- to 54-state loops
-# (benchmarks/bench_freqresp.py). A singular zI - H (a pole on the grid) goes to
-# python-control, which reports it as infinite.
+# loop over the grid (_hessenberg_solve, vectorised over the frequencies) instead of one
+# library call per frequency, as python-control's StateSpace.__call__ makes them: 21 to
+# 70 times faster on the seed drive's plants and controllers, 2.6 times on a 56-state
+# MIMO block (benchmarks/bench_freqresp.py; the loop one frequency at a time was 1.7 to
+# 2.8 times slower than this one on 49 to 3 states). A singular zI - H (a pole on the
+# grid) goes to python-control, which reports it as infinite.
 
 
 def _batched_response(sys: control.StateSpace, z: np.ndarray) -> np.ndarray | None:
@@ -103,49 +105,154 @@ def _batched_response(sys: control.StateSpace, z: np.ndarray) -> np.ndarray | No
     return out if ok and np.all(np.isfinite(out)) else None
 
 
-@njit(cache=True)
+_F_BLOCK = 32  # frequencies a pass of _hessenberg_solve (the vector loops' length)
+
+
+@njit(cache=True, error_model="numpy")
 def _hessenberg_solve(H, B, C, D, z, out):  # pragma: no cover - compiled
     """out[f] = C (z_f I - H)^-1 B + D with ``H`` upper Hessenberg: elimination of each
     subdiagonal entry with the larger of the two rows as pivot, then back substitution;
-    False at the first zero pivot (a singular ``z_f I - H``)."""
+    False at the first zero pivot (a singular ``z_f I - H``).
+
+    Each frequency's operations are those of the elimination done one frequency at a
+    time with numba's complex arithmetic (CPython's product and quotient, ``abs`` as
+    ``hypot``), in the same order, bit for bit (``tests/test_lti.py`` keeps that loop as
+    its reference); only the order of the frequencies differs. They run ``_F_BLOCK`` at
+    a time, real and imaginary parts apart, with the frequency innermost, so that the
+    loops vectorise: the row swaps are selects fused with the elimination, the
+    quotient's two branches are selects (:func:`_cdiv`), and the pivot test compares
+    squared moduli, falling back on ``hypot`` where they are within 1e-12 of each other,
+    below 1e-290 or not finite (there the squares could order them differently).
+    """
     n, nu, ny = H.shape[0], B.shape[1], C.shape[0]
-    M = np.empty((n, n), np.complex128)
-    X = np.empty((n, nu), np.complex128)
-    for f in range(z.size):
+    F = _F_BLOCK
+    Mr = np.zeros((n, n, F))
+    Mi = np.zeros((n, n, F))
+    Xr = np.empty((n, nu, F))
+    Xi = np.empty((n, nu, F))
+    zr = np.empty(F)
+    zi = np.empty(F)
+    pr = np.empty(F)
+    pi = np.empty(F)
+    a2 = np.empty(F)
+    b2 = np.empty(F)
+    sw = np.empty(F, np.bool_)
+    ar_ = np.empty(F)
+    ai_ = np.empty(F)
+    for f0 in range(0, z.size, F):
+        nf = min(F, z.size - f0)
+        for q in range(nf):
+            zr[q] = z[f0 + q].real
+            zi[q] = z[f0 + q].imag
         for i in range(n):
-            for j in range(n):
-                M[i, j] = -H[i, j]
-            M[i, i] += z[f]
+            for j in range(max(i - 1, 0), n):
+                h = -H[i, j]
+                for q in range(nf):
+                    Mr[i, j, q] = h
+                    Mi[i, j, q] = 0.0
+            for q in range(nf):
+                Mr[i, i, q] += zr[q]
+                Mi[i, i, q] = 0.0 + zi[q]
             for m in range(nu):
-                X[i, m] = B[i, m]
+                b = B[i, m]
+                for q in range(nf):
+                    Xr[i, m, q] = b
+                    Xi[i, m, q] = 0.0
         for k in range(n - 1):
-            if abs(M[k + 1, k]) > abs(M[k, k]):
-                for j in range(k, n):
-                    M[k, j], M[k + 1, j] = M[k + 1, j], M[k, j]
-                for m in range(nu):
-                    X[k, m], X[k + 1, m] = X[k + 1, m], X[k, m]
-            if M[k, k] == 0:
-                return False
-            piv = M[k + 1, k] / M[k, k]
+            for q in range(nf):
+                a2[q] = Mr[k + 1, k, q] * Mr[k + 1, k, q] + Mi[k + 1, k, q] * Mi[k + 1, k, q]
+                b2[q] = Mr[k, k, q] * Mr[k, k, q] + Mi[k, k, q] * Mi[k, k, q]
+                sw[q] = a2[q] > b2[q]
+            for q in range(nf):
+                if not (abs(a2[q] - b2[q]) > 1e-12 * (a2[q] + b2[q]) and a2[q] + b2[q] > 1e-290):
+                    sw[q] = math.hypot(Mr[k + 1, k, q], Mi[k + 1, k, q]) > math.hypot(Mr[k, k, q], Mi[k, k, q])
+            for q in range(nf):
+                s = sw[q]
+                ur, ui, vr, vi = Mr[k, k, q], Mi[k, k, q], Mr[k + 1, k, q], Mi[k + 1, k, q]
+                Mr[k, k, q] = vr if s else ur
+                Mi[k, k, q] = vi if s else ui
+                Mr[k + 1, k, q] = ur if s else vr
+                Mi[k + 1, k, q] = ui if s else vi
+            for q in range(nf):
+                if Mr[k, k, q] == 0.0 and Mi[k, k, q] == 0.0:
+                    return False
+            _cdiv(Mr[k + 1, k], Mi[k + 1, k], Mr[k, k], Mi[k, k], pr, pi, nf)
+            # the rows' swap and the elimination in one pass
             for j in range(k + 1, n):
-                M[k + 1, j] -= piv * M[k, j]
+                for q in range(nf):
+                    s = sw[q]
+                    ur, ui, vr, vi = Mr[k, j, q], Mi[k, j, q], Mr[k + 1, j, q], Mi[k + 1, j, q]
+                    cr = vr if s else ur
+                    ci = vi if s else ui
+                    er = ur if s else vr
+                    ei = ui if s else vi
+                    Mr[k, j, q] = cr
+                    Mi[k, j, q] = ci
+                    Mr[k + 1, j, q] = er - (pr[q] * cr - pi[q] * ci)
+                    Mi[k + 1, j, q] = ei - (pr[q] * ci + pi[q] * cr)
             for m in range(nu):
-                X[k + 1, m] -= piv * X[k, m]
-        if M[n - 1, n - 1] == 0:
-            return False
+                for q in range(nf):
+                    s = sw[q]
+                    ur, ui, vr, vi = Xr[k, m, q], Xi[k, m, q], Xr[k + 1, m, q], Xi[k + 1, m, q]
+                    cr = vr if s else ur
+                    ci = vi if s else ui
+                    er = ur if s else vr
+                    ei = ui if s else vi
+                    Xr[k, m, q] = cr
+                    Xi[k, m, q] = ci
+                    Xr[k + 1, m, q] = er - (pr[q] * cr - pi[q] * ci)
+                    Xi[k + 1, m, q] = ei - (pr[q] * ci + pi[q] * cr)
+        for q in range(nf):
+            if Mr[n - 1, n - 1, q] == 0.0 and Mi[n - 1, n - 1, q] == 0.0:
+                return False
         for k in range(n - 1, -1, -1):
             for m in range(nu):
-                acc = X[k, m]
+                for q in range(nf):
+                    ar_[q] = Xr[k, m, q]
+                    ai_[q] = Xi[k, m, q]
                 for j in range(k + 1, n):
-                    acc -= M[k, j] * X[j, m]
-                X[k, m] = acc / M[k, k]
+                    for q in range(nf):
+                        cr, ci, xr, xi = Mr[k, j, q], Mi[k, j, q], Xr[j, m, q], Xi[j, m, q]
+                        ar_[q] -= cr * xr - ci * xi
+                        ai_[q] -= cr * xi + ci * xr
+                _cdiv(ar_, ai_, Mr[k, k], Mi[k, k], Xr[k, m], Xi[k, m], nf)
         for y in range(ny):
             for m in range(nu):
-                acc = D[y, m] + 0j
+                for q in range(nf):
+                    ar_[q] = D[y, m] + 0.0
+                    ai_[q] = 0.0
                 for i in range(n):
-                    acc += C[y, i] * X[i, m]
-                out[f, y, m] = acc
+                    c = C[y, i]
+                    for q in range(nf):
+                        xr, xi = Xr[i, m, q], Xi[i, m, q]
+                        ar_[q] += c * xr - 0.0 * xi
+                        ai_[q] += c * xi + 0.0 * xr
+                for q in range(nf):
+                    out[f0 + q, y, m] = complex(ar_[q], ai_[q])
     return True
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _cdiv(ar, ai, br, bi, outr, outi, nf):  # pragma: no cover - compiled
+    """``out = a / b`` for the first ``nf`` lanes (real and imaginary parts apart):
+    CPython's algorithm (``_Py_c_quot``), as numba compiles complex division, with both
+    branches computed and one selected (the other's division by zero is discarded:
+    ``error_model="numpy"``); NaN where a part of ``b`` is NaN."""
+    for q in range(nf):
+        a_r, a_i, b_r, b_i = ar[q], ai[q], br[q], bi[q]
+        abr, abi = abs(b_r), abs(b_i)
+        r1 = b_i / b_r
+        d1 = b_r + b_i * r1
+        x1r = (a_r + a_i * r1) / d1
+        x1i = (a_i - a_r * r1) / d1
+        r2 = b_r / b_i
+        d2 = b_r * r2 + b_i
+        x2r = (a_r * r2 + a_i) / d2
+        x2i = (a_i * r2 - a_r) / d2
+        first = abr >= abi
+        second = abi >= abr
+        outr[q] = x1r if first else (x2r if second else np.nan)
+        outi[q] = x1i if first else (x2i if second else np.nan)
 
 
 def zoh_integrals(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
