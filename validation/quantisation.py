@@ -88,6 +88,7 @@ class _BlockResponses:
     def __init__(self, f: np.ndarray, dt: float) -> None:
         self.f, self.dt = f, dt
         self.unit_delay = delay_response(f, dt, 1)
+        self._delays: dict[int, np.ndarray] = {1: self.unit_delay}
         self._store: dict[tuple[str, str, str], np.ndarray] = {}
         self._keys: dict[int, tuple[dict, str]] = {}
         self._bare: dict[tuple[str, str, str], tuple[DualStageDesign, np.ndarray]] = {}
@@ -105,6 +106,12 @@ class _BlockResponses:
         if k not in self._store:
             self._store[k] = doc_response(block, self.f)
         return self._store[k]
+
+    def delay(self, n: int) -> np.ndarray:
+        """``z^-n`` on ``f`` (:func:`delay_response`), once per ``n``."""
+        if n not in self._delays:
+            self._delays[n] = delay_response(self.f, self.dt, n)
+        return self._delays[n]
 
     def comb_loop_gain(self, blk: RdobBlock, block: dict, fmt: FixedFormat, form: Form) -> float:
         """:meth:`RdobBlock.comb_loop_gain` on ``f``, once per block and variant."""
@@ -200,7 +207,9 @@ class _Quantised:
             q = self.block(qn, f) if qn in self.fw else dob.q_filter.response(f, dt)
             pn = dob.inverse
             pn_inv = self.block(inv, f) if inv in self.fw else ss_response(pn.A, pn.B, pn.C, pn.D, f, dt)
-            zm = delay_response(f, dt, dob.rel_degree)
+            zm = (self.responses.delay(dob.rel_degree) if self.responses is not None and f is self.responses.f
+                  and dt == self.responses.dt
+                  else delay_response(f, dt, dob.rel_degree))
             out[key] = equivalent_controller_response(c0, q, pn_inv, zm)
             out[f"{prefix}_comb"] = 1 - zm * q
         if d.dual_stage and "cm" in parts:
