@@ -142,7 +142,8 @@ def _systems():
     assert out[-1].nstates == 2 and out[-1].A[0, 0] == 0.3, "no grid point where the squares misorder a tie"
     b = build(load_problem(ROOT / "problems" / "seed_cases.toml"))
     d = b.candidates["dual_stage_rdob"]
-    out += [d.bare_controller("vcm"), d.bare_controller("pzt"), discretize(b.vcm_plant, b.dt), discretize(b.pzt_plant, b.dt)]
+    out += [d.bare_controller("vcm"), d.bare_controller("pzt")]
+    out += [discretize(b.vcm_plant, b.dt), discretize(b.pzt_plant, b.dt)]
     return out
 
 
