@@ -23,6 +23,7 @@ import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -316,22 +317,39 @@ class _Grid:
         return int(np.argmin(np.abs(self.f - LOW_FREQUENCY_HZ)))
 
     def single_stage(self) -> _Grid:
-        return _Grid(self.f, self.pv, None, self.pv_cases, None)
+        grid = _Grid(self.f, self.pv, None, self.pv_cases, None)
+        if "pv_cases_abs" in self.__dict__:
+            grid.__dict__["pv_cases_abs"] = self.pv_cases_abs
+        return grid
 
     def sensitivity_db(self, c: dict[str, np.ndarray]) -> np.ndarray:
         """``20 log10 |S|`` on the nominal plant."""
         return db(_sensitivity(c, self.pv, self.pm))
 
+    @cached_property
+    def pv_cases_abs(self) -> np.ndarray:
+        """``|P_v|`` of every case (shared by the candidates)."""
+        return np.abs(self.pv_cases)
+
+    @cached_property
+    def pm_cases_abs(self) -> np.ndarray | None:
+        """``|P_m|`` of every case, None single stage."""
+        return None if self.pm_cases is None else np.abs(self.pm_cases)
+
     def plant_set(self, c: dict[str, np.ndarray]) -> _PlantSet:
         """The controllers ``c`` on every plant of the set."""
+        # (n_cases, n_f) arrays of 30 MB and more: computed in place, one scratch for the products
         a = _outer_factor(c)
-        f_cases = self.pv_cases * a  # 1/S = 1 + C_m P_m + C_v (1 + C_m P_m_hat) P_v, in place
-        if self.pm_cases is not None and "cm" in c:
-            f_cases += self.pm_cases * c["cm"]
+        f_cases = self.pv_cases * a  # 1/S = 1 + C_m P_m + C_v (1 + C_m P_m_hat) P_v
+        pm_cases, pm_abs = (self.pm_cases, self.pm_cases_abs) if "cm" in c else (None, None)
+        if pm_cases is not None:
+            f_cases += np.multiply(pm_cases, c["cm"])
         f_cases += 1
-        s_abs = 1 / np.abs(f_cases)
-        mv = np.max(np.abs(self.pv_cases) * s_abs, axis=0)
-        mm = None if self.pm_cases is None or "cm" not in c else np.max(np.abs(self.pm_cases) * s_abs, axis=0)
+        s_abs = np.abs(f_cases)
+        np.divide(1, s_abs, out=s_abs)
+        scratch = np.multiply(self.pv_cases_abs, s_abs)
+        mv = np.max(scratch, axis=0)
+        mm = None if pm_abs is None else np.max(np.multiply(pm_abs, s_abs, out=scratch), axis=0)
         return _PlantSet(self, c, a, f_cases, s_abs, np.max(s_abs, axis=0), mv, mm)
 
 
