@@ -5,20 +5,19 @@ same designs, filters and plant set, today's code beside the code at ``--before`
     python benchmarks/bench_quantisation.py [PROBLEM.toml ...] [--before REV] [--repeat N]
 
 Default problems: seed_cases (6 candidates, 54 cases), nss_v2_cases and redesign_vcm_q
-(whose designs come from running its redesign once, here). ``--before`` (default
-008f18d, the head before the vectorised analysis) extracts that revision with
-``git archive`` into a temporary folder and runs the same timing there in a
-subprocess, on the designs pickled here. It prints the median of ``--repeat`` runs
-(wall and CPU, one BLAS thread for both revisions), the closed-loop simulation of the
-quantised loops (new, after only) and the machine's load: on a shared machine the wall
-times are noisy, the CPU times less so.
+(a redesign's or feedback redesign's designs come from running it once, here).
+``--before`` (default 008f18d, the head before the vectorised analysis) extracts that
+revision with ``git archive`` into a temporary folder and runs the same timing there in
+a subprocess, on the designs that revision makes of the same problems. It prints the
+median of ``--repeat`` runs (wall and CPU, one BLAS thread for both revisions), the
+closed-loop simulation of the quantised loops (new, after only) and the machine's load:
+on a shared machine the wall times are noisy, the CPU times less so.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import statistics
 import subprocess
 import sys
@@ -33,7 +32,7 @@ DEFAULT = ["problems/seed_cases.toml", "problems/nss_v2_cases.toml", "problems/r
 
 def _designs(path: str):
     """``(designs, filters_doc, args)`` of a problem: its candidates as judged (a
-    redesign's run once) and what quantisation_effects takes."""
+    redesign's or feedback redesign's run once) and what quantisation_effects takes."""
     from dualservo.build import build
     from dualservo.export import filters_document
     from dualservo.pipeline import RUNNERS
@@ -41,8 +40,8 @@ def _designs(path: str):
 
     built = build(load_problem(path), path)
     designs = dict(built.candidates)
-    if built.problem.kind == "redesign":
-        designs = RUNNERS["redesign"](built, path, {}, jobs=1, progress=False, cache=None).designs
+    if built.problem.kind in ("redesign", "feedback"):  # the candidates a run makes
+        designs = RUNNERS[built.problem.kind](built, path, {}, jobs=1, progress=False, cache=None).designs
     built = replace(built, candidates=designs)
     limits = {c.name: c.limit for c in built.problem.constraints}
     args = dict(vcm_plant=built.vcm_plant, pzt_plant=built.pzt_plant, cases=built.cases, dt=built.dt,
@@ -67,32 +66,27 @@ def _time(payload: dict, repeat: int) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-def _child(pickled: str, repeat: int) -> None:
+def _payload(path: str) -> dict:
+    """What :func:`_time` times for one problem, made by the code imported."""
+    _, designs, filters, args = _designs(path)
+    return {"designs": designs, "filters": filters, "args": args}
+
+
+def _child(problems: str, repeat: int) -> None:
     import dualservo.validation.quantisation as q
 
     shim = os.environ["PYTHONPATH"]
     if not Path(q.__file__).is_relative_to(shim):  # the editable install would give today's code
         raise SystemExit(f"the earlier revision was not imported: {q.__file__} is not under {shim}")
-    with open(pickled, "rb") as fh:
-        payloads = pickle.load(fh)
-    for name, payload in payloads.items():
-        wall, cpu = _time(payload, repeat)
-        print(f"{name} {wall} {cpu}", flush=True)
+    for path in problems.split(os.pathsep):
+        wall, cpu = _time(_payload(path), repeat)
+        print(f"{Path(path).stem} {wall} {cpu}", flush=True)
 
 
-class _Pickler(pickle.Pickler):
-    """python-control's StateSpace holds lambdas: pickled as its matrices and sample time."""
-
-    def reducer_override(self, obj):
-        import control
-
-        if isinstance(obj, control.StateSpace):
-            return control.ss, (obj.A, obj.B, obj.C, obj.D, obj.dt)
-        return NotImplemented
-
-
-def _before(rev: str, payloads: dict, repeat: int) -> dict[str, tuple[float, float]]:
-    """Time the code at ``rev`` on the same payloads, in a subprocess."""
+def _before(rev: str, problems: list[str], repeat: int) -> dict[str, tuple[float, float]]:
+    """Time the code at ``rev`` on the same problems, in a subprocess. It makes its own
+    designs (a redesign's run once there too): designs hold closures, which do not
+    pickle."""
     with tempfile.TemporaryDirectory(prefix="bench_quantisation_") as tmp:
         tree, shim = Path(tmp) / "tree", Path(tmp) / "shim" / "dualservo"
         tree.mkdir()
@@ -104,12 +98,8 @@ def _before(rev: str, payloads: dict, repeat: int) -> dict[str, tuple[float, flo
             (shim / item.name).symlink_to(item)
         (shim / "design").symlink_to(tree / "design")
         (shim / "validation").symlink_to(tree / "validation")
-        pickled = Path(tmp) / "payloads.pkl"
-        with open(pickled, "wb") as fh:
-            _Pickler(fh).dump({k: {**v, "designs": {n: replace(d, _cache={}) for n, d in v["designs"].items()}}
-                               for k, v in payloads.items()})
         env = {**os.environ, "PYTHONPATH": str(shim.parent)}
-        out = subprocess.run([sys.executable, __file__, "--child", str(pickled), "--repeat", str(repeat)],
+        out = subprocess.run([sys.executable, __file__, "--child", os.pathsep.join(problems), "--repeat", str(repeat)],
                              check=True, capture_output=True, text=True, env=env, cwd=tmp).stdout
     return {line.split()[0]: (float(line.split()[1]), float(line.split()[2])) for line in out.splitlines()}
 
@@ -126,19 +116,21 @@ def main() -> None:
         return
 
     from dualservo.validation.quantised_loops import QUANTISED_REVOLUTIONS, quantised_closed_loops
+    from dualservo.validation.sampled_data import SampledDataModel
     from dualservo.validation.study import make_disturbances
 
     payloads, info, loops = {}, {}, {}
-    for p in a.problems:
-        path = str(ROOT / p) if not Path(p).is_absolute() else p
+    paths = [str(ROOT / p) if not Path(p).is_absolute() else p for p in a.problems]
+    for p, path in zip(a.problems, paths):
         built, designs, filters, args = _designs(path)
         name = Path(p).stem
         payloads[name] = {"designs": designs, "filters": filters, "args": args}
         info[name] = (len(designs), len(built.cases))
         spec = built.problem.validation
-        if spec is not None:
-            short = spec.model_copy(update={"revolutions": min(spec.revolutions, QUANTISED_REVOLUTIONS)})
-            dist = make_disturbances(short, built.dt, built.problem.timing.sectors)
+        # as dualservo.pipeline simulates them (not under a sampled-data protocol)
+        if spec is not None and built.disturbances is not None and not isinstance(built.disturbances, SampledDataModel):
+            dist = make_disturbances(built.disturbances, min(spec.revolutions, QUANTISED_REVOLUTIONS), built.dt,
+                                     built.problem.timing.sectors)
             quantised_closed_loops(designs, filters, built.cases, dist, period=built.problem.timing.sectors,
                                    stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate)  # compiles
             t = time.perf_counter()
@@ -146,7 +138,7 @@ def main() -> None:
                                    stroke_limit_track=spec.stroke_limit_track, saturate=spec.saturate)
             loops[name] = time.perf_counter() - t
     after = {name: _time(payload, a.repeat) for name, payload in payloads.items()}
-    before = _before(a.before, payloads, a.repeat) if a.before else {}
+    before = _before(a.before, paths, a.repeat) if a.before else {}
     load = os.getloadavg()
     print(f"quantisation analysis (result.json 'quantisation'), median of {a.repeat}; "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
