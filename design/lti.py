@@ -101,15 +101,19 @@ def _batched_response(sys: control.StateSpace, z: np.ndarray) -> np.ndarray | No
     Cq = np.ascontiguousarray(np.asarray(sys.C, float) @ Q)
     out = np.empty((z.size, Cq.shape[0], Bq.shape[1]), complex)
     ok = _hessenberg_solve(np.ascontiguousarray(H), Bq, Cq, np.ascontiguousarray(np.asarray(sys.D, float)),
-                           np.ascontiguousarray(z, complex), out)
+                           np.ascontiguousarray(z, complex), out, _frequency_block(H.shape[0]))
     return out if ok and np.all(np.isfinite(out)) else None
 
 
-_F_BLOCK = 32  # frequencies a pass of _hessenberg_solve (the vector loops' length)
+def _frequency_block(n: int) -> int:
+    """Frequencies a pass of :func:`_hessenberg_solve` for ``n`` states: 32 (the vector
+    loops' length) up to 64 states, fewer beyond, a multiple of 4, so that its
+    ``2 n^2`` doubles a frequency stay within about 2 MB (the second-level cache)."""
+    return max(4, min(32, (131072 // max(n * n, 1)) // 4 * 4))
 
 
 @njit(cache=True, error_model="numpy")
-def _hessenberg_solve(H, B, C, D, z, out):  # pragma: no cover - compiled
+def _hessenberg_solve(H, B, C, D, z, out, F):  # pragma: no cover - compiled
     """out[f] = C (z_f I - H)^-1 B + D with ``H`` upper Hessenberg: elimination of each
     subdiagonal entry with the larger of the two rows as pivot, then back substitution;
     False at the first zero pivot (a singular ``z_f I - H``).
@@ -117,15 +121,14 @@ def _hessenberg_solve(H, B, C, D, z, out):  # pragma: no cover - compiled
     Each frequency's operations are those of the elimination done one frequency at a
     time with numba's complex arithmetic (CPython's product and quotient, ``abs`` as
     ``hypot``), in the same order, bit for bit (``tests/test_lti.py`` keeps that loop as
-    its reference); only the order of the frequencies differs. They run ``_F_BLOCK`` at
-    a time, real and imaginary parts apart, with the frequency innermost, so that the
+    its reference); only the order of the frequencies differs. They run ``F`` at a time
+    (:func:`_frequency_block`), real and imaginary parts apart, with the frequency innermost, so that the
     loops vectorise: the row swaps are selects fused with the elimination, the
     quotient's two branches are selects (:func:`_cdiv`), and the pivot test compares
     squared moduli, falling back on ``hypot`` where they are within 1e-12 of each other,
     below 1e-290 or not finite (there the squares could order them differently).
     """
     n, nu, ny = H.shape[0], B.shape[1], C.shape[0]
-    F = _F_BLOCK
     Mr = np.zeros((n, n, F))
     Mi = np.zeros((n, n, F))
     Xr = np.empty((n, nu, F))

@@ -150,19 +150,23 @@ def _systems():
 def test_vectorised_solve_equals_one_frequency_at_a_time_bit_for_bit():
     # grids shorter than, as long as and longer than a frequency block, inside the unit
     # circle's exact points z = 1 and -1, and with them (where a system has a pole there,
-    # the first zero pivot ends both alike)
-    F = lti._F_BLOCK
+    # the first zero pivot ends both alike); blocks of 32 and of 4 frequencies
     inner = Z_GRID[1:-1]
     for sys in _systems():
         H, Q = lti.sla.hessenberg(np.asarray(sys.A, float), calc_q=True)
         args = (np.ascontiguousarray(H), np.ascontiguousarray(Q.T @ np.asarray(sys.B, float)),
                 np.ascontiguousarray(np.asarray(sys.C, float) @ Q), np.ascontiguousarray(np.asarray(sys.D, float)))
-        for z in (inner[:1], inner[:F - 1], inner[:F], inner, Z_GRID):
-            z = np.ascontiguousarray(z)
-            want = np.full((z.size, *np.shape(sys.D)), np.nan + 0j)
-            got = want.copy()
-            ok_want, ok_got = _one_frequency_at_a_time(*args, z, want), lti._hessenberg_solve(*args, z, got)
-            assert ok_want == ok_got
-            assert ok_want or z.size == Z_GRID.size
-            if ok_want:
-                assert np.array_equal(got.view(float), want.view(float)), (sys.nstates, z.size)
+        for F in (32, 4):
+            for z in (inner[:1], inner[:F - 1], inner[:F], inner, Z_GRID):
+                z = np.ascontiguousarray(z)
+                want = np.full((z.size, *np.shape(sys.D)), np.nan + 0j)
+                got = want.copy()
+                ok_want, ok_got = _one_frequency_at_a_time(*args, z, want), lti._hessenberg_solve(*args, z, got, F)
+                assert ok_want == ok_got
+                assert ok_want or z.size == Z_GRID.size
+                if ok_want:
+                    assert np.array_equal(got.view(float), want.view(float)), (sys.nstates, z.size, F)
+
+
+def test_frequency_block_keeps_the_working_set_small():
+    assert [lti._frequency_block(n) for n in (0, 1, 49, 64, 65, 100, 200, 700)] == [32, 32, 32, 32, 28, 12, 4, 4]
