@@ -486,3 +486,18 @@ def test_rdob_with_its_own_numerator_is_exported_by_structure(built, n0):
     f = np.linspace(1.0, 0.5 / built.dt, 2001)
     err = np.max(np.abs(q.response(f, built.dt) - dob.q_filter.response(f, built.dt)))
     assert err < 1e-9, f"structure differs from RdobQ.response by {err:.2e}"
+
+
+def test_the_analysis_asks_for_ordinary_pages_and_gives_numpy_its_setting_back():
+    from numpy._core.multiarray import _set_madvise_hugepage
+
+    from dualservo.validation.quantisation import _small_pages
+
+    before = _set_madvise_hugepage(True)
+    try:
+        with pytest.raises(RuntimeError), _small_pages():
+            assert _set_madvise_hugepage(False) is False  # off inside (the call returns the setting it replaces)
+            raise RuntimeError
+        assert _set_madvise_hugepage(True) is True  # back on after, an exception notwithstanding
+    finally:
+        _set_madvise_hugepage(before)

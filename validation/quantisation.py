@@ -21,7 +21,8 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any, Literal
@@ -559,10 +560,33 @@ def quantisation_effects(
     """
     # one BLAS thread: the work is element-wise over the grid and small matrix products,
     # which extra threads only slow down (they spin; measured 3.9 s of CPU instead of 1.7)
-    with threadpool_limits(1):
+    with threadpool_limits(1), _small_pages():
         return _effects(designs, filters_doc, vcm_plant=vcm_plant, pzt_plant=pzt_plant, cases=cases, dt=dt,
                         period=period, baseline=baseline, peak_sensitivity_limit_db=peak_sensitivity_limit_db,
                         with_margins=with_margins)
+
+
+@contextmanager
+def _small_pages() -> Iterator[None]:
+    """numpy's new arrays on ordinary pages while the analysis runs, then as before.
+
+    The analysis fills (cases x grid) arrays of 30 MB and more, each once or twice.
+    numpy asks the kernel for huge pages for any array of 4 MB or more; where the kernel
+    compacts memory to find them at the first touch (transparent huge pages on
+    ``madvise``, as on this project's machines), filling a fresh 32 MB array took 90-100
+    ms against 13 ms on ordinary pages, and redesign_feedback's analysis, the first in its
+    process, 2.37 s against 1.77 s. numpy's switch (``NUMPY_MADVISE_HUGEPAGE``'s, at run
+    time) is private: where it is missing nothing changes."""
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage  # type: ignore[attr-defined]
+    except ImportError:
+        yield
+        return
+    previous = _set_madvise_hugepage(False)
+    try:
+        yield
+    finally:
+        _set_madvise_hugepage(previous)
 
 
 def _effects(
