@@ -122,12 +122,12 @@ def _hessenberg_solve(H, B, C, D, z, out, F):  # pragma: no cover - compiled
     time with numba's complex arithmetic (CPython's product and quotient, ``abs`` as
     ``hypot``), in the same order, bit for bit (``tests/test_lti.py`` keeps that loop as
     its reference); only the order of the frequencies differs. They run ``F`` at a time
-    (:func:`_frequency_block`), real and imaginary parts apart, with the frequency innermost, so that the
-    loops vectorise: the row swaps are selects fused with the elimination, the
-    quotient's two branches are selects (:func:`_cdiv`), and the pivot test compares
-    squared moduli, falling back on ``hypot`` where they are within 1e-12 of each other,
-    below 1e-290 or not finite (there the squares could order them differently).
-    """
+    (:func:`_frequency_block`), real and imaginary parts apart, with the frequency
+    innermost, so that the loops vectorise: the row swaps are selects fused with the
+    elimination, the quotient's two branches are selects (:func:`_cdiv`), and the pivot
+    test compares squared moduli, falling back on ``hypot`` where they are within 1e-12
+    of each other, below 1e-290 or not finite (there the squares could order them
+    differently)."""
     n, nu, ny = H.shape[0], B.shape[1], C.shape[0]
     Mr = np.zeros((n, n, F))
     Mi = np.zeros((n, n, F))
