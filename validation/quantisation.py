@@ -575,7 +575,7 @@ def _small_pages() -> Iterator[None]:
     compacts memory to find them at the first touch (transparent huge pages on
     ``madvise``, as on this project's machines), filling a fresh 32 MB array took 90-100
     ms against 13 ms on ordinary pages, and redesign_feedback's analysis, the first in its
-    process, 2.37 s against 1.77 s. numpy's switch (``NUMPY_MADVISE_HUGEPAGE``'s, at run
+    process, 2.37 s against 1.81 s. numpy's switch (``NUMPY_MADVISE_HUGEPAGE``'s, at run
     time) is private: where it is missing nothing changes."""
     try:
         from numpy._core.multiarray import _set_madvise_hugepage  # type: ignore[attr-defined]
