@@ -1,6 +1,6 @@
 """The fixed-point analysis per problem, before and after: the time of
-``validation.quantisation.quantisation_effects`` (result.json ``quantisation``) on the
-same designs, filters and plant set, today's code beside the code at ``--before``.
+``validation.quantisation.quantisation_effects`` (result.json ``quantisation``) on each
+problem's candidates, today's code beside the code at ``--before``.
 
     python benchmarks/bench_quantisation.py [PROBLEM.toml ...] [--before REV] [--repeat N]
 
@@ -8,10 +8,11 @@ Default problems: seed_cases (6 candidates, 54 cases), nss_v2_cases and redesign
 (a redesign's or feedback redesign's designs come from running it once, here).
 ``--before`` (default 008f18d, the head before the vectorised analysis) extracts that
 revision with ``git archive`` into a temporary folder and runs the same timing there in
-a subprocess, on the designs that revision makes of the same problems. It prints the
-median of ``--repeat`` runs (wall and CPU, one BLAS thread for both revisions), the
-closed-loop simulation of the quantised loops (new, after only) and the machine's load:
-on a shared machine the wall times are noisy, the CPU times less so.
+a subprocess, on the designs that revision makes of its problem files of the same names
+(the same designs where neither the files nor the design code changed in between). It
+prints the median of ``--repeat`` runs (wall and CPU, one BLAS thread for both
+revisions), the closed-loop simulation of the quantised loops (new, after only) and the
+machine's load: on a shared machine the wall times are noisy, the CPU times less so.
 """
 
 from __future__ import annotations
@@ -84,9 +85,10 @@ def _child(problems: str, repeat: int) -> None:
 
 
 def _before(rev: str, problems: list[str], repeat: int) -> dict[str, tuple[float, float]]:
-    """Time the code at ``rev`` on the same problems, in a subprocess. It makes its own
-    designs (a redesign's run once there too): designs hold closures, which do not
-    pickle."""
+    """Time the code at ``rev`` on the same problems, in a subprocess: the problem files
+    of that name at ``rev`` (which its code reads), those missing there left out. It
+    makes its own designs (a redesign's run once there too): designs hold closures,
+    which do not pickle."""
     with tempfile.TemporaryDirectory(prefix="bench_quantisation_") as tmp:
         tree, shim = Path(tmp) / "tree", Path(tmp) / "shim" / "dualservo"
         tree.mkdir()
@@ -99,7 +101,10 @@ def _before(rev: str, problems: list[str], repeat: int) -> dict[str, tuple[float
         (shim / "design").symlink_to(tree / "design")
         (shim / "validation").symlink_to(tree / "validation")
         env = {**os.environ, "PYTHONPATH": str(shim.parent)}
-        out = subprocess.run([sys.executable, __file__, "--child", os.pathsep.join(problems), "--repeat", str(repeat)],
+        there = [str(tree / "problems" / Path(p).name) for p in problems if (tree / "problems" / Path(p).name).exists()]
+        if not there:
+            return {}
+        out = subprocess.run([sys.executable, __file__, "--child", os.pathsep.join(there), "--repeat", str(repeat)],
                              check=True, capture_output=True, text=True, env=env, cwd=tmp).stdout
     return {line.split()[0]: (float(line.split()[1]), float(line.split()[2])) for line in out.splitlines()}
 
