@@ -317,11 +317,10 @@ class _Grid:
         """Index of :data:`LOW_FREQUENCY_HZ` in ``f``."""
         return int(np.argmin(np.abs(self.f - LOW_FREQUENCY_HZ)))
 
+    @cached_property
     def single_stage(self) -> _Grid:
-        grid = _Grid(self.f, self.pv, None, self.pv_cases, None)
-        if "pv_cases_abs" in self.__dict__:
-            grid.__dict__["pv_cases_abs"] = self.pv_cases_abs
-        return grid
+        """The grid without the PZT (for single-stage candidates), made once."""
+        return _Grid(self.f, self.pv, None, self.pv_cases, None)
 
     def sensitivity_db(self, c: dict[str, np.ndarray]) -> np.ndarray:
         """``20 log10 |S|`` on the nominal plant."""
@@ -649,7 +648,7 @@ def _effects(
         key = (tuple((n, responses.key(b)) for n, b in docs.items()), d.dual_stage, margins_too)
         if key not in done:
             done[key] = _candidate_effects(
-                d, fw_all[cand], docs, grid if d.dual_stage else grid.single_stage(), responses,
+                d, fw_all[cand], docs, grid if d.dual_stage else grid.single_stage, responses,
                 mar_grids[cand], pv_form, pm_form if d.dual_stage else None, peak_sensitivity_limit_db, margins_too,
             )
         out["candidates"][cand] = copy.deepcopy(done[key])
