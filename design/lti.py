@@ -180,31 +180,11 @@ def _hessenberg_solve(H, B, C, D, z, out, F):  # pragma: no cover - compiled
                 if Mr[k, k, q] == 0.0 and Mi[k, k, q] == 0.0:
                     return False
             _cdiv(Mr[k + 1, k], Mi[k + 1, k], Mr[k, k], Mi[k, k], pr, pi, nf)
-            # the rows' swap and the elimination in one pass
+            # the rows' swap and the elimination in one pass, of M and of X
             for j in range(k + 1, n):
-                for q in range(nf):
-                    s = sw[q]
-                    ur, ui, vr, vi = Mr[k, j, q], Mi[k, j, q], Mr[k + 1, j, q], Mi[k + 1, j, q]
-                    cr = vr if s else ur
-                    ci = vi if s else ui
-                    er = ur if s else vr
-                    ei = ui if s else vi
-                    Mr[k, j, q] = cr
-                    Mi[k, j, q] = ci
-                    Mr[k + 1, j, q] = er - (pr[q] * cr - pi[q] * ci)
-                    Mi[k + 1, j, q] = ei - (pr[q] * ci + pi[q] * cr)
+                _swap_eliminate(Mr[k, j], Mi[k, j], Mr[k + 1, j], Mi[k + 1, j], sw, pr, pi, nf)
             for m in range(nu):
-                for q in range(nf):
-                    s = sw[q]
-                    ur, ui, vr, vi = Xr[k, m, q], Xi[k, m, q], Xr[k + 1, m, q], Xi[k + 1, m, q]
-                    cr = vr if s else ur
-                    ci = vi if s else ui
-                    er = ur if s else vr
-                    ei = ui if s else vi
-                    Xr[k, m, q] = cr
-                    Xi[k, m, q] = ci
-                    Xr[k + 1, m, q] = er - (pr[q] * cr - pi[q] * ci)
-                    Xi[k + 1, m, q] = ei - (pr[q] * ci + pi[q] * cr)
+                _swap_eliminate(Xr[k, m], Xi[k, m], Xr[k + 1, m], Xi[k + 1, m], sw, pr, pi, nf)
         for q in range(nf):
             if Mr[n - 1, n - 1, q] == 0.0 and Mi[n - 1, n - 1, q] == 0.0:
                 return False
@@ -233,6 +213,24 @@ def _hessenberg_solve(H, B, C, D, z, out, F):  # pragma: no cover - compiled
                 for q in range(nf):
                     out[f0 + q, y, m] = complex(ar_[q], ai_[q])
     return True
+
+
+@njit(cache=True, inline="always")
+def _swap_eliminate(ur, ui, vr, vi, sw, pr, pi, nf):  # pragma: no cover - compiled
+    """One column of rows ``k`` (``u``) and ``k + 1`` (``v``) for the first ``nf`` lanes:
+    swapped where ``sw``, then ``v -= p u`` (``p`` the pivot ratio, numba's complex
+    product: real ``pr c_r - pi c_i``, imaginary ``pr c_i + pi c_r``)."""
+    for q in range(nf):
+        s = sw[q]
+        a_r, a_i, b_r, b_i = ur[q], ui[q], vr[q], vi[q]
+        cr = b_r if s else a_r
+        ci = b_i if s else a_i
+        er = a_r if s else b_r
+        ei = a_i if s else b_i
+        ur[q] = cr
+        ui[q] = ci
+        vr[q] = er - (pr[q] * cr - pi[q] * ci)
+        vi[q] = ei - (pr[q] * ci + pi[q] * cr)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
