@@ -210,8 +210,7 @@ class _Quantised:
             pn = dob.inverse
             pn_inv = self.block(inv, f) if inv in self.fw else ss_response(pn.A, pn.B, pn.C, pn.D, f, dt)
             zm = (self.responses.delay(dob.rel_degree) if self.responses is not None and f is self.responses.f
-                  and dt == self.responses.dt
-                  else delay_response(f, dt, dob.rel_degree))
+                  else delay_response(f, dt, dob.rel_degree))  # on the grid as block() tells it
             out[key] = equivalent_controller_response(c0, q, pn_inv, zm)
             out[f"{prefix}_comb"] = 1 - zm * q
         if d.dual_stage and "cm" in parts:
