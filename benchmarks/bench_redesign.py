@@ -59,8 +59,9 @@ def main() -> None:
 
 
 def joint_ldl() -> None:
-    """Clarabel's defaults against the project's LDL settings on redesign_joint's PZT
-    problem (401 taps, first exact pass), the same data and limits."""
+    """Clarabel's defaults, its supernodal LDL (faer) on one thread and the project's
+    settings (:data:`design.convex.SOLVER_OPTIONS`) on redesign_joint's PZT problem
+    (401 taps, first exact pass), the same data and limits."""
     path = ROOT / "problems" / "redesign_joint.toml"
     data = read_problem_data(path)
     b = build(parse_problem(data, str(path)), str(path))
@@ -72,18 +73,20 @@ def joint_ldl() -> None:
     lim = prep.limits_for("pzt")
     print(f"Clarabel on redesign_joint's PZT problem ({2 * pb.n_taps + 1} taps, {pb.f_hz.size} points, "
           "objective pes_variance_worst)")
-    print(f"{'settings':>44} {'solve [s]':>9} {'iters':>5} {'objective':>14} status")
-    got = {}
-    for label, opts in (("defaults (qdldl, <= 10 refinement steps)", {}),
-                        ("SOLVER_OPTIONS " + str(SOLVER_OPTIONS["CLARABEL"]["direct_solve_method"]),
-                         SOLVER_OPTIONS["CLARABEL"])):
+    print(f"{'settings':>58} {'solve [s]':>9} {'iters':>5} {'objective':>17} status")
+    ours = SOLVER_OPTIONS["CLARABEL"]
+    runs = {}
+    for label, opts in (("Clarabel's defaults (auto: faer, every core)", {}),
+                        ("faer, one thread, <= 3 refinement steps",
+                         {**ours, "direct_solve_method": "faer"}),
+                        (f"SOLVER_OPTIONS ({ours['direct_solve_method']}, one thread, <= 3 steps)", ours)):
         r = solve_rdob_q(pb, lim, objective="pes_variance_worst", allow_inaccurate=True, solver_options=opts)
-        got[label] = r
-        print(f"{label:>44} {r.solve_time_s:>9.2f} {r.iterations:>5} {r.objective:>14.10e} {r.status}")
-    a, c = got.values()
-    ratio, diff = a.solve_time_s / c.solve_time_s, abs(a.objective / c.objective - 1)
-    print(f"ratio {ratio:.2f}x; objectives differ by {diff:.1e}")
-
+        runs[label] = r
+        print(f"{label:>58} {r.solve_time_s:>9.2f} {r.iterations:>5} {r.objective:>17.12e} {r.status}")
+    mine = runs[list(runs)[-1]]
+    for label, r in list(runs.items())[:-1]:
+        print(f"{label}: {r.solve_time_s / mine.solve_time_s:.2f}x SOLVER_OPTIONS' time; "
+              f"objectives differ by {abs(r.objective / mine.objective - 1):.1e}")
 
 if __name__ == "__main__":
     main()

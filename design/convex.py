@@ -297,12 +297,14 @@ class ConvexResult:
     deferred: tuple[str, ...] = ()
 
 
-# Clarabel's supernodal LDL (faer) with at most 3 refinement steps a solve: the
-# dense numerator block makes the factor large. A 401-tap PZT problem took 33.0 s with
-# the defaults (qdldl, up to 10 refinement steps) and 17.9 s with these on 3068 points
-# and 3 robust plants, 14.7 s and 10.8 s on redesign_joint's (2887 points, 1 plant;
-# benchmarks/bench_redesign.py), the optimum the same to 1e-9 relative.
-SOLVER_OPTIONS = {"CLARABEL": {"direct_solve_method": "faer", "max_threads": 1, "iterative_refinement_max_iter": 3}}
+# Clarabel's QDLDL factorisation, one thread, at most 3 refinement steps a solve.
+# Clarabel's default method ("auto") is its supernodal LDL, faer, on every core. On
+# redesign_joint's 401-tap PZT pass (2887 points, 1 robust plant; benchmarks/bench_redesign.py)
+# QDLDL took 4.6 s, faer 8.9 s on one thread and 13.4 s on every core, the optimum the same
+# to 1.3e-9 relative; on every other redesign problem's passes the two were within 0.3 s of each other.
+# (The figures that chose faer compared it with "the defaults", taken for QDLDL; with
+# clarabel 0.11 they are faer on every core.)
+SOLVER_OPTIONS = {"CLARABEL": {"direct_solve_method": "qdldl", "max_threads": 1, "iterative_refinement_max_iter": 3}}
 
 
 def _affine(g: np.ndarray, h):
