@@ -91,12 +91,18 @@ CAP_TOL = 5e-4  # relative, inside the pipeline's back-off of the mismatch bound
 
 
 def _dm(v) -> ca.DM:
-    """A real numpy vector as a CasADi column (numpy * SX would broadcast wrongly)."""
+    """A real numpy vector as a CasADi column (numpy * MX would broadcast wrongly)."""
     return ca.DM(np.asarray(v, float).reshape(-1, 1))
 
 
+# The expressions are MX, graphs of operations on whole grids. As SX, a graph of every
+# grid point's operations, redesign_joint's refinement (2887 points) spent 5.0 s of its
+# 12.2 s in nlpsol building the fit's and the refinement's IPOPT problems; as MX, 0.07 s
+# of 3.4 s (IPOPT's iterations cheaper too).
+
+
 def _h_expr(x, order: int, w: np.ndarray):
-    """``|G(e^jw)|^2`` as a CasADi expression of the parameters ``x``."""
+    """``|G(e^jw)|^2`` as a CasADi expression of the parameters ``x`` (MX)."""
     cw, sw, c2w, s2w = (_dm(v) for v in (np.cos(w), np.sin(w), np.cos(2 * w), np.sin(2 * w)))
     h = x[0] ** 2 * ca.DM.ones(w.size, 1)
     for j in range(order // 2):
@@ -195,7 +201,7 @@ def fit_numerator(
     gain of ``G`` is then lowered until the cap holds at every point, exactly.
     """
     w = 2 * np.pi * pb.f_hz * pb.dt
-    x = ca.SX.sym("x", 1 + 4 * (order // 2) + 2 * (order % 2))
+    x = ca.MX.sym("x", 1 + 4 * (order // 2) + 2 * (order % 2))
     h = _h_expr(x, order, w)
     err = h - _dm(h_target)
     lo, hi = _bounds(order, r_max)
@@ -206,7 +212,7 @@ def fit_numerator(
     cap = np.minimum(1.0, pb.h_bound) * (1 - CAP_TOL)
     excess = ca.fmax(h / _dm(cap) - 1, 0)
     f = ca.sumsqr(err) / w.size + FIT_PENALTY * ca.sumsqr(excess) / w.size
-    xs, _, _ = _ipopt({"x": x, "f": f, "g": ca.SX(0, 1)}, x0, lo, hi, np.zeros(0), np.zeros(0), max_iter)
+    xs, _, _ = _ipopt({"x": x, "f": f, "g": ca.MX(0, 1)}, x0, lo, hi, np.zeros(0), np.zeros(0), max_iter)
     over = float(np.max(IirNumerator(order, xs).response(pb.f_hz, pb.dt) / cap))
     if over > 1:
         xs = xs.copy()
@@ -261,7 +267,7 @@ def refine_numerator(
 
     variance = objective in ("pes_variance", "pes_variance_worst")
     key = objective if variance else "harmonic_max_abs_s"
-    x = ca.SX.sym("x", start.x.size)
+    x = ca.MX.sym("x", start.x.size)
     h, hh, hm = (_h_expr(x, order, 2 * np.pi * f * pb.dt) for f in grids)
     s2, sh2, sm2, t2, th2 = _exact_parts(pb, h, hh, hm)
     # each robust plant's |S|^2 on the grid and at the harmonics, exact (30), where the
