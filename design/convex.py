@@ -302,8 +302,8 @@ class ConvexResult:
 # redesign_joint's 401-tap PZT pass (2887 points, 1 robust plant; benchmarks/bench_redesign.py)
 # QDLDL took 4.6 s, faer 8.9 s on one thread and 13.4 s on every core, the optimum the same
 # to 1.3e-9 relative; on every other redesign problem's passes the two were within 0.3 s of each other.
-# (The figures that chose faer compared it with "the defaults", taken for QDLDL; with
-# clarabel 0.11 they are faer on every core.)
+# (The benchmark that chose faer labelled the defaults QDLDL; with clarabel 0.11, as
+# installed, they are faer on every core.)
 SOLVER_OPTIONS = {"CLARABEL": {"direct_solve_method": "qdldl", "max_threads": 1, "iterative_refinement_max_iter": 3}}
 
 
