@@ -88,5 +88,6 @@ def joint_ldl() -> None:
         print(f"{label}: {r.solve_time_s / mine.solve_time_s:.2f}x SOLVER_OPTIONS' time; "
               f"objectives differ by {abs(r.objective / mine.objective - 1):.1e}")
 
+
 if __name__ == "__main__":
     main()

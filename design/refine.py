@@ -97,8 +97,8 @@ def _dm(v) -> ca.DM:
 
 # The expressions are MX, graphs of operations on whole grids. As SX, a graph of every
 # grid point's operations, redesign_joint's refinement (2887 points) spent 5.0 s of its
-# 12.2 s in nlpsol building the fit's and the refinement's IPOPT problems; as MX, 0.07 s
-# of 3.4 s (IPOPT's iterations cheaper too).
+# 12.2 s in nlpsol building the fit's and the refinement's IPOPT problems; as MX, 0.05 s
+# of 2.4 s (IPOPT's iterations cheaper too).
 
 
 def _h_expr(x, order: int, w: np.ndarray):
