@@ -18,6 +18,8 @@ __all__ = [
     "variance_grid",
     "sensitivity_grid",
     "comb_grid",
+    "check_grid",
+    "CHECK_POINTS",
 ]
 
 
@@ -118,3 +120,20 @@ def comb_grid(dt: float, period: int, alpha: float, *, per_harmonic: int = 16) -
     with tuning parameter ``alpha``, eq. (36)."""
     bw = max(1 - alpha, 1e-4) / (2 * np.pi * dt)
     return around_harmonics(dt, period, np.linspace(-6, 6, per_harmonic) * bw, first=0, unique=False)
+
+
+# Uniform points a limit sampled on a design grid is checked on besides (check_grid). On
+# redesign_joint's convex candidate the largest mismatch term of (30) on 2000, 5000,
+# 10 000, 20 000, 40 000 and 100 000 of them (with the design grid) was 0.7598, 0.7600,
+# 0.76067 and then the same; 0.7145 on the design grid alone. nss_v1_redesign's: 0.3120,
+# then 0.3122 from 5000 (0.2997 on its grid).
+CHECK_POINTS = 10_000
+
+
+def check_grid(f: np.ndarray, dt: float, *, points: int = CHECK_POINTS) -> np.ndarray:
+    """``f`` plus ``points`` uniform points strictly inside ``(0, f_N)``, sorted: where a
+    limit that a design imposes at the points of ``f`` is checked between them too (a
+    zero-phase FIR numerator of ``2K + 1`` taps can swing between points spaced more
+    than about ``1 / ((2K + 1) T)`` apart)."""
+    inner = np.linspace(0.0, 0.5 / dt, points + 2)[1:-1]
+    return np.unique(np.concatenate([np.asarray(f, float), inner]))

@@ -20,7 +20,7 @@ from dualservo.design.loop import sensitivity
 from dualservo.design.lti import freqresp
 from dualservo.design.rdob import DisturbanceObserver
 
-__all__ = ["LoopResponses", "dob_to_redesign", "rdob_problem", "with_numerator"]
+__all__ = ["LoopResponses", "dob_to_redesign", "mismatch_term", "rdob_problem", "with_numerator"]
 
 
 class LoopResponses:
@@ -82,6 +82,54 @@ def _g(dob: DisturbanceObserver, f: np.ndarray, dt: float) -> np.ndarray:
     return (1 - q.alpha_n) * E / (1 - q.alpha_n * q.q_response(f, dt) * E)
 
 
+def _factors(dob: DisturbanceObserver, f: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The plant-independent factors of ``dob`` on ``f``: ``z^-m``, ``g`` and ``P_n^-1``."""
+    m = dob.q_filter.rel_degree
+    return np.exp(-2j * np.pi * f * dt * m), _g(dob, f, dt), freqresp(dob.inverse, f)
+
+
+def _loop_parts(loop: Literal["vcm", "pzt"], r: LoopResponses, zm: np.ndarray, g: np.ndarray, pn_inv: np.ndarray):
+    """``(S_0, g, M_p, a, b)`` of ``loop``'s RDOB on ``r``'s plant and grid: the sensitivity
+    with this RDOB off, ``g``, the mismatch factor of (30) and ``T_ym = a + b h``;
+    ``zm, g, pn_inv`` from :func:`_factors` on the same grid."""
+    if loop == "vcm":
+        s0 = r.sensitivity(cv=r.cv0)
+        if r.dual:
+            lm = r.cm * r.pm
+            M = (r.pv * pn_inv - zm) * (1 + lm) + r.pv * pn_inv * r.cm * (r.pmh - r.pm)
+            a = -r.pm * r.cm * s0
+            b = -a * g
+        else:
+            M = r.pv * pn_inv - zm
+            a = b = np.zeros_like(r.f, dtype=complex)
+    else:
+        s0 = r.sensitivity(cm=r.cm0)
+        lv = r.cv * r.pv
+        M = (1 + lv) * (r.pm * pn_inv - zm) + lv * pn_inv * (r.pmh - r.pm)
+        # T_ym ~ -P_m (C_m + Q P_n^-1) S_0 with Q = g h z^m
+        a = -r.pm * r.cm0 * s0
+        b = -r.pm * pn_inv * (g / zm) * s0
+    return s0, g, M, a, b
+
+
+def _mismatch_factors(loop: Literal["vcm", "pzt"], plants: list[LoopResponses],
+                      factors: tuple[np.ndarray, np.ndarray, np.ndarray]):
+    """``|g M_p S_0,p|`` of ``loop``'s RDOB on each plant (``factors`` on their grid),
+    one array a plant: the mismatch term of (30) per unit ``|h|``."""
+    for r in plants:
+        s0p, gp, Mp, _, _ = _loop_parts(loop, r, *factors)
+        yield np.abs(gp * Mp * s0p)
+
+
+def mismatch_term(design: DualStageDesign, loop: Literal["vcm", "pzt"], plants: list[LoopResponses]) -> np.ndarray:
+    """The mismatch term of (30), ``|Q M_p S_0,p|`` with ``|Q| = |g h|``, of ``loop``'s
+    RDOB at each point of the plants' grid, the largest over ``plants`` (``design`` on
+    each plant, all on one grid)."""
+    dob = dob_to_redesign(design, loop)
+    f = plants[0].f
+    h = np.abs(dob.q_filter.h_response(f, design.dt))
+    return h * np.max(np.array(list(_mismatch_factors(loop, plants, _factors(dob, f, design.dt)))), axis=0)
+
 def dob_to_redesign(design: DualStageDesign, loop: Literal["vcm", "pzt"]) -> DisturbanceObserver:
     """The RDOB of ``loop`` whose Q numerator a redesign replaces; a :class:`DesignError`
     when the design has none there."""
@@ -120,38 +168,16 @@ def rdob_problem(
     """
     dt = design.dt
     dob = dob_to_redesign(design, loop)
-    q = dob.q_filter
-    m = q.rel_degree
-
-    N = q.period
+    N = dob.q_filter.period
     f = nominal.f
     f_mid = midway_grid(dt, N)
     # the plant-independent factors z^-m, g and P_n^-1, once per grid
-    factors = {grid: (np.exp(-2j * np.pi * x * dt * m), _g(dob, x, dt), freqresp(dob.inverse, x))
-               for grid, x in (("main", f), ("mid", f_mid), ("harm", harmonics_hz))}
+    factors = {grid: _factors(dob, x, dt) for grid, x in (("main", f), ("mid", f_mid), ("harm", harmonics_hz))}
 
     def parts(r: LoopResponses, grid: str):
         """S_0 (this RDOB off), g, the mismatch factor M_p and T_ym = a + b h on ``grid``
         (``r`` evaluated on it)."""
-        zm, g, pn_inv = factors[grid]
-        if loop == "vcm":
-            s0 = r.sensitivity(cv=r.cv0)
-            if r.dual:
-                lm = r.cm * r.pm
-                M = (r.pv * pn_inv - zm) * (1 + lm) + r.pv * pn_inv * r.cm * (r.pmh - r.pm)
-                a = -r.pm * r.cm * s0
-                b = -a * g
-            else:
-                M = r.pv * pn_inv - zm
-                a = b = np.zeros_like(f, dtype=complex)
-        else:
-            s0 = r.sensitivity(cm=r.cm0)
-            lv = r.cv * r.pv
-            M = (1 + lv) * (r.pm * pn_inv - zm) + lv * pn_inv * (r.pmh - r.pm)
-            # T_ym ~ -P_m (C_m + Q P_n^-1) S_0 with Q = g h z^m
-            a = -r.pm * r.cm0 * s0
-            b = -r.pm * pn_inv * (g / zm) * s0
-        return s0, g, M, a, b
+        return _loop_parts(loop, r, *factors[grid])
 
     s0, g, _, a, b = parts(nominal, "main")
     # Exact sensitivity (30): S(h) = S_0 (1 - g h) / (1 + beta h) for real h(w); beta
@@ -170,9 +196,7 @@ def rdob_problem(
     beta_f, beta_m, beta_h = beta(nominal, s0, g), beta(nom_mid, s0m, gm), beta(nom_h, s0h, gh)
     # Mismatch bound on every plant: |Q M_p S0_p| <= gamma with |Q| = |g h|
     bound = np.full(f.size, np.inf)
-    for r in plants:
-        s0p, gp, Mp, _, _ = parts(r, "main")
-        denom = np.abs(gp * Mp * s0p)
+    for denom in _mismatch_factors(loop, plants, factors["main"]):
         with np.errstate(divide="ignore"):
             bound = np.minimum(bound, np.where(denom > 0, gamma / denom, np.inf))
     robust = None

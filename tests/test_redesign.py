@@ -152,6 +152,41 @@ def test_refinement_never_ends_worse_than_its_start(small, small_problem):
     assert np.all(np.abs(poles) <= 0.9 + 1e-9)
 
 
+
+def test_the_mismatch_check_sees_between_the_design_grid_points(small):
+    # The problems bound |h| at the design grid's points; frequency_checks measures the
+    # mismatch term of (30) there and on check_grid's uniform points. With the points
+    # around the largest term taken out of the grid, the check still finds it.
+    from dualservo.design.grids import check_grid
+    from dualservo.design.passes import plant_set
+    from dualservo.design.redesign import mismatch_term
+    from dualservo.validation.judge import frequency_checks
+
+    b, data, settings = small
+    base = b.candidates[b.baseline_name]
+
+    def on(d):
+        return mismatch_term(base, "vcm", plant_set(d, d.nominal(base)))
+
+    on_grid = float(np.max(on(data)))
+    # the problem's own bound, gamma / max_p |g M_p S_0,p|, says the same at the grid's points
+    pb = loop_problem(data, settings, base, "vcm", robust=False)
+    h = np.abs(base.vcm_dob.q_filter.h_response(data.f, b.dt))
+    assert on_grid == pytest.approx(data.gamma_for("vcm") * np.max(h / pb.h_bound), rel=1e-12)
+    # the largest term on the check grid, and the design grid without its points where the
+    # term is within 10 % of that
+    on_fine = data.nominal(base, check_grid(data.f, b.dt))
+    largest = float(np.max(mismatch_term(base, "vcm", [on_fine.for_plant(pv, pm) for pv, pm in data.plants])))
+    keep = on(data) < 0.9 * largest
+    sparse = replace(data, f=data.f[keep], weight=data.weight[keep],
+                     plant_weights=[w[keep] for w in data.plant_weights],
+                     plant_responses=[(a[keep], None if m is None else m[keep]) for a, m in data.plant_responses])
+    assert 0 < np.sum(~keep) < keep.size // 2
+    checked = frequency_checks(sparse, settings, base, base, period=b.problem.timing.sectors)["mismatch_bound"]
+    assert checked == pytest.approx(largest, rel=1e-9)  # the check finds what the grid misses
+    assert checked >= on_grid * (1 - 1e-12)
+
+
 def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     # Issue 4: "an independent computation for the report's VCM alone, without input
     # delay, gives about 6.6 %TP" (modal numerators k_g, as the benchmark writes them).

@@ -13,11 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualservo.design.dualstage import DualStageDesign
-from dualservo.design.grids import midway_grid, variance_grid
+from dualservo.design.grids import check_grid, midway_grid, variance_grid
 from dualservo.design.lti import db
 from dualservo.design.margins import Margins
-from dualservo.design.passes import RedesignData, RedesignSettings, loop_problem, plant_set, resolved_peak
+from dualservo.design.passes import RedesignData, RedesignSettings, resolved_peak
 from dualservo.design.plants import ModalPlant, discretize
+from dualservo.design.redesign import mismatch_term
 from dualservo.validation.cache import RunCache
 from dualservo.validation.metrics import METRIC_KEYS, PesMetrics
 from dualservo.validation.stability import design_digest
@@ -82,35 +83,35 @@ def frequency_checks(data: RedesignData, settings: RedesignSettings, design: Dua
     """The frequency-domain constraints of CONTRACT, on the exact sensitivity (no
     approximation (31)).
 
+    The problems impose their limits at the design grid's points (``data.f``); a long
+    FIR numerator bounded there can break them between its points. So every limit
+    but the waterbed is checked on :func:`design.grids.check_grid`: the design grid
+    and :data:`design.grids.CHECK_POINTS` uniform points up to Nyquist.
+
     ``waterbed_amplification_db`` against ``baseline`` midway between harmonics (nominal
-    plant); ``peak_sensitivity_db`` over every plant, each peak refined off the grid (the
-    thin-margin plants' peaks are ~1 Hz wide); ``mismatch_bound``, the largest mismatch
-    term of (30) over the plant set for the redesigned loops; ``pzt_low_band_share``,
-    ``max |T_ym| / |1 - S_base|`` below ``settings.low_band_hz`` (dual stage).
+    plant, as CONTRACT defines it); ``peak_sensitivity_db`` over every plant, each peak
+    refined off the check grid (the thin-margin plants' peaks are ~1 Hz wide);
+    ``mismatch_bound``, the largest mismatch term of (30) over the plant set for the
+    redesigned loops; ``pzt_low_band_share``, ``max |T_ym| / |1 - S_base|`` below
+    ``settings.low_band_hz`` (dual stage).
     """
     dt = design.dt
     f_mid = midway_grid(dt, period)
     s_mid = data.nominal(design, f_mid).sensitivity()
     b_mid = data.nominal(baseline, f_mid).sensitivity()
-    nom = data.nominal(design)
-    peak = max(float(db(resolved_peak(design, x).peak)) for x in plant_set(data, nom))
+    f = check_grid(data.f, dt)
+    nom = data.nominal(design, f)
+    plants = [nom.for_plant(pv, pm if design.dual_stage else None) for pv, pm in data.plants]
+    peak = max(float(db(resolved_peak(design, x).peak)) for x in plants)
     out = {"waterbed_amplification_db": float(np.max(db(s_mid) - db(b_mid))), "peak_sensitivity_db": peak}
-    mm = 0.0
-    for loop in settings.loops:
-        dob = design.dob(loop)
-        if dob is None:
-            continue
-        pb = loop_problem(data, settings, design, loop, robust=False)
-        h = np.abs(dob.q_filter.h_response(pb.f_hz, dt))
-        mm = max(mm, float(data.gamma_for(loop) * np.max(h / pb.h_bound)))
-    out["mismatch_bound"] = mm
+    loops = [loop for loop in settings.loops if design.dob(loop) is not None]
+    out["mismatch_bound"] = max((float(np.max(mismatch_term(design, loop, plants))) for loop in loops), default=0.0)
     if design.dual_stage:
-        base = data.nominal(baseline)
-        sel = data.f <= settings.low_band_hz
+        base = data.nominal(baseline, f)
+        sel = f <= settings.low_band_hz
         out["pzt_low_band_share"] = float(np.max(np.abs(nom.pzt_displacement()[sel])
                                                  / np.abs(1 - base.sensitivity()[sel])))
     return out
-
 
 def bode_integral(data: RedesignData, design: DualStageDesign, baseline: DualStageDesign,
                   bands_hz: Sequence[float], *, period: int) -> dict:
