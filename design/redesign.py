@@ -130,6 +130,7 @@ def mismatch_term(design: DualStageDesign, loop: Literal["vcm", "pzt"], plants: 
     h = np.abs(dob.q_filter.h_response(f, design.dt))
     return h * np.max(np.array(list(_mismatch_factors(loop, plants, _factors(dob, f, design.dt)))), axis=0)
 
+
 def dob_to_redesign(design: DualStageDesign, loop: Literal["vcm", "pzt"]) -> DisturbanceObserver:
     """The RDOB of ``loop`` whose Q numerator a redesign replaces; a :class:`DesignError`
     when the design has none there."""
