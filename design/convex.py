@@ -208,6 +208,9 @@ class RdobDesignProblem:
         (None: approximation (31)).
     robust : the plants of the robust objective and of the peak limit (None: the
         nominal only).
+    f_extra, h_bound_extra : points off the main grid [Hz] where only the box
+        ``0 <= h <= 1`` and the mismatch bound ``|h| <= h_bound_extra`` are imposed (the
+        check grid's points where a solve broke them; :func:`design.passes.convex_redesign`).
     """
 
     f_hz: np.ndarray
@@ -234,6 +237,8 @@ class RdobDesignProblem:
     nonnegative: bool = True
     at: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     robust: RobustPlants | None = None
+    f_extra: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    h_bound_extra: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def robust_plants(self, objective: str) -> RobustPlants:
         """:attr:`robust`, which ``objective`` needs; a :class:`ValueError` if the problem
@@ -611,6 +616,14 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
     box = []
     if pb.nonnegative:
         box += [h >= 0, h <= 1]
+    hx = None
+    if pb.f_extra.size:
+        # the box and the mismatch bound off the main grid, where a long FIR swung beyond
+        # them between the grid's points (one dense block, as h's)
+        hx = cp.Variable(pb.f_extra.size, name="h_extra")
+        definitions.append(hx == cosine_basis(pb.f_extra, pb.dt, pb.n_taps) @ c)
+        if pb.nonnegative:
+            box += [hx >= 0, hx <= 1]
     cons["h_range"] = box
     if waterbed_db is not None:
         mr, mi = _affine(pb.g_mid, hm)
@@ -638,6 +651,10 @@ def _build(pb: RdobDesignProblem, objective: str, limits: QLimits) -> dict:
         finite = pb.h_bound < (1.0 if pb.nonnegative else np.inf)
         if np.any(finite):
             cons["mismatch_bound"] = [cp.abs(h[finite]) <= pb.h_bound[finite]]
+    if hx is not None:
+        finite = pb.h_bound_extra < (1.0 if pb.nonnegative else np.inf)
+        if np.any(finite):
+            cons.setdefault("mismatch_bound", []).append(cp.abs(hx[finite]) <= pb.h_bound_extra[finite])
     if pb.ym is not None and (s3 is not None or speak is not None or share is not None):
         ya = pb.ym.a + 0j
         yb = pb.ym.b + 0j
@@ -710,7 +727,8 @@ def _culprits(pb: RdobDesignProblem, objective: str, limits: QLimits, solver: st
     names = []
     for drop in options:
         if drop == "mismatch_bound":
-            g = _build(replace(pb, h_bound=np.full(pb.h_bound.shape, np.inf)), objective, limits)
+            g = _build(replace(pb, h_bound=np.full(pb.h_bound.shape, np.inf),
+                               h_bound_extra=np.full(pb.h_bound_extra.shape, np.inf)), objective, limits)
         else:
             g = _build(pb, objective, limits.without(drop))
         constraints = g["_definitions"] + [x for v in g["_constraints"].values() for x in v]

@@ -28,8 +28,9 @@ from dualservo.design.convex import ConvexResult, QLimits, RdobDesignProblem, co
 from dualservo.design.dualstage import DualStageDesign
 from dualservo.design.errors import DesignError, InfeasibleError, SolverError
 from dualservo.design.filters import zero_phase_from_causal
+from dualservo.design.grids import check_grid
 from dualservo.design.lti import PeakSearch, freqresp, resolve_peaks
-from dualservo.design.redesign import LoopResponses, dob_to_redesign, rdob_problem, with_numerator
+from dualservo.design.redesign import LoopResponses, dob_to_redesign, numerator_bound, rdob_problem, with_numerator
 from dualservo.design.refine import RefineResult, refine_numerator
 
 __all__ = [
@@ -371,6 +372,60 @@ def _solve(pb: RdobDesignProblem, limits: QLimits, settings: RedesignSettings) -
     return solve_rdob_q(pb, limits, objective=settings.objective, solver=settings.solver, allow_inaccurate=True)
 
 
+@dataclass(frozen=True)
+class _OffGrid:
+    """The check grid's points off a loop problem's main grid (:func:`design.grids.check_grid`)
+    and the mismatch bound on the numerator there, as solved (backed off)."""
+
+    f: np.ndarray
+    bound: np.ndarray
+
+    @classmethod
+    def of(cls, data: RedesignData, design: DualStageDesign, loop: Loop, pb: RdobDesignProblem) -> _OffGrid:
+        f = check_grid(data.f, design.dt)
+        f = f[~np.isin(f, pb.f_hz)]
+        on = data.nominal(design, f)
+        plants = [on.for_plant(pv, pm if design.dual_stage else None) for pv, pm in data.plants]
+        return cls(f, numerator_bound(design, loop, plants, data.gamma_for(loop)))
+
+    def to_add(self, pb: RdobDesignProblem, c: np.ndarray) -> np.ndarray:
+        """Indices of the points to impose the bound at: none while ``c``'s numerator keeps
+        within the bound as stated (the solved one relaxed by its back-off) everywhere;
+        otherwise every point where it comes within ``GENERATION_MARGIN`` of the solved one."""
+        ratio = np.abs(cosine_basis(self.f, pb.dt, pb.n_taps) @ c) / self.bound
+        if not np.any(ratio > 1 / (1 - BACK_OFF_REL)):
+            return np.zeros(0, int)
+        return np.flatnonzero(ratio > 1 - GENERATION_MARGIN)
+
+
+# Constraint generation for the mismatch bound, which the problem imposes at the main
+# grid's points: a long FIR numerator can swing beyond it between them (redesign_joint's
+# 401-tap PZT numerator reached -0.44 and 1.30 where the grid's points were 70 Hz apart,
+# its mismatch term 0.761 against the 0.75 limit). After a solve that breaks it on the
+# check grid, the points within GENERATION_MARGIN of it are added and the pass solved
+# again, at most GENERATION_ROUNDS times.
+GENERATION_ROUNDS = 4
+GENERATION_MARGIN = 0.05
+
+
+def _solve_generated(pb0: RdobDesignProblem, point: tuple[np.ndarray, np.ndarray, np.ndarray], limits: QLimits,
+                     settings: RedesignSettings, off: _OffGrid) -> tuple[ConvexResult, RdobDesignProblem]:
+    """One pass linearised at ``point``, solved again with points of ``off`` added to the
+    problem (:meth:`_OffGrid.to_add`) until its numerator keeps within the mismatch bound
+    between the grid's points too (or :data:`GENERATION_ROUNDS`); returns the last solve
+    and the problem with those points (for the next passes)."""
+    res = _solve(pb0.linearised_at(*point), limits, settings)
+    for _ in range(GENERATION_ROUNDS):
+        new = np.setdiff1d(off.f[off.to_add(pb0, res.coefficients)], pb0.f_extra)
+        if not new.size:
+            break
+        idx = np.searchsorted(off.f, new)
+        pb0 = replace(pb0, f_extra=np.concatenate([pb0.f_extra, off.f[idx]]),
+                      h_bound_extra=np.concatenate([pb0.h_bound_extra, off.bound[idx]]))
+        res = _solve(pb0.linearised_at(*point), limits, settings)
+    return res, pb0
+
+
 @_one_blas_thread
 def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualStageDesign,
                     name: str) -> tuple[DualStageDesign, list[LoopStep]]:
@@ -409,6 +464,7 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
                 # an empty feasible set where an earlier one used it all.
                 limits = replace(limits, waterbed_budget=(i + 1, len(settings.loops)))
             pb0 = loop_problem(data, settings, design, loop, reference=start)
+            off = _OffGrid.of(data, design, loop, pb0)
             point = _numerator_values(pb0, design, loop)
             began = evaluate_h(pb0, *point, exact=True)
             approx = None
@@ -422,9 +478,8 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
             best_exact: dict[str, float] = {}
             stopped = ""
             for k in range(MAX_PASSES):
-                pb = pb0.linearised_at(*point)
                 try:
-                    res = _solve(pb, limits, settings)
+                    res, pb0 = _solve_generated(pb0, point, limits, settings, off)
                 except (InfeasibleError, SolverError):
                     if best is None:
                         raise

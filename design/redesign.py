@@ -20,7 +20,7 @@ from dualservo.design.loop import sensitivity
 from dualservo.design.lti import freqresp
 from dualservo.design.rdob import DisturbanceObserver
 
-__all__ = ["LoopResponses", "dob_to_redesign", "mismatch_term", "rdob_problem", "with_numerator"]
+__all__ = ["LoopResponses", "dob_to_redesign", "mismatch_term", "numerator_bound", "rdob_problem", "with_numerator"]
 
 
 class LoopResponses:
@@ -121,6 +121,26 @@ def _mismatch_factors(loop: Literal["vcm", "pzt"], plants: list[LoopResponses],
         yield np.abs(gp * Mp * s0p)
 
 
+def _h_bound(loop: Literal["vcm", "pzt"], plants: list[LoopResponses],
+             factors: tuple[np.ndarray, np.ndarray, np.ndarray], gamma: float) -> np.ndarray:
+    """``|h| <= gamma / max_p |g M_p S_0,p|``: the bound on the numerator that keeps the
+    mismatch term of (30) within ``gamma`` on every plant (inf where it vanishes)."""
+    bound = np.full(plants[0].f.size, np.inf)
+    for denom in _mismatch_factors(loop, plants, factors):
+        with np.errstate(divide="ignore"):
+            bound = np.minimum(bound, np.where(denom > 0, gamma / denom, np.inf))
+    return bound
+
+
+def numerator_bound(design: DualStageDesign, loop: Literal["vcm", "pzt"], plants: list[LoopResponses],
+                    gamma: float) -> np.ndarray:
+    """The bound on ``|h|`` of ``loop``'s RDOB that keeps the mismatch term of (30) within
+    ``gamma`` on every one of ``plants`` (``design`` on each, all on one grid), at each
+    point of their grid: the problem's ``h_bound`` on another grid."""
+    dob = dob_to_redesign(design, loop)
+    return _h_bound(loop, plants, _factors(dob, plants[0].f, design.dt), gamma)
+
+
 def mismatch_term(design: DualStageDesign, loop: Literal["vcm", "pzt"], plants: list[LoopResponses]) -> np.ndarray:
     """The mismatch term of (30), ``|Q M_p S_0,p|`` with ``|Q| = |g h|``, of ``loop``'s
     RDOB at each point of the plants' grid, the largest over ``plants`` (``design`` on
@@ -196,10 +216,7 @@ def rdob_problem(
     s_base_mid = np.abs(ref.at(f_mid).sensitivity())
     beta_f, beta_m, beta_h = beta(nominal, s0, g), beta(nom_mid, s0m, gm), beta(nom_h, s0h, gh)
     # Mismatch bound on every plant: |Q M_p S0_p| <= gamma with |Q| = |g h|
-    bound = np.full(f.size, np.inf)
-    for denom in _mismatch_factors(loop, plants, factors["main"]):
-        with np.errstate(divide="ignore"):
-            bound = np.minimum(bound, np.where(denom > 0, gamma / denom, np.inf))
+    bound = _h_bound(loop, plants, factors["main"], gamma) if plants else np.full(f.size, np.inf)
     robust = None
     if objective_plants:
         rows = []

@@ -187,6 +187,29 @@ def test_the_mismatch_check_sees_between_the_design_grid_points(small):
     assert checked >= on_grid * (1 - 1e-12)
 
 
+
+def test_points_off_the_grid_get_the_mismatch_bound_by_constraint_generation(small, small_problem):
+    # Between the main grid's points a numerator can break the mismatch bound it keeps at
+    # them; _solve_generated adds the check points where it does and solves again.
+    from dualservo.design.passes import _OffGrid, _solve_generated
+
+    b, data, settings = small
+    pb0 = small_problem
+    point = tuple(np.zeros(x.size) for x in (pb0.f_hz, pb0.f_harm, pb0.f_mid))
+    lim = QLimits(waterbed_amplification_db=1.0)
+    free = solve_rdob_q(pb0.linearised_at(*point), lim)
+    # off-grid points where the free optimum's numerator is large, given a bound it breaks
+    f = np.setdiff1d(np.linspace(50.0, 12000.0, 400), pb0.f_hz)
+    h_free = cosine_basis(f, b.dt, pb0.n_taps) @ free.coefficients
+    assert np.max(h_free) > 0.2
+    off = _OffGrid(f, np.full(f.size, 0.1))
+    res, pb = _solve_generated(pb0, point, lim, settings, off)
+    h = cosine_basis(f, b.dt, pb0.n_taps) @ res.coefficients
+    assert 0 < pb.f_extra.size < f.size  # only the points that bind were added
+    assert np.max(np.abs(h)) <= 0.1 * (1 + 1e-3)  # within the bound as stated, everywhere off the grid
+    assert res.objective >= free.objective * (1 - 1e-9)  # a tighter problem
+
+
 def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     # Issue 4: "an independent computation for the report's VCM alone, without input
     # delay, gives about 6.6 %TP" (modal numerators k_g, as the benchmark writes them).
