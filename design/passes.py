@@ -436,7 +436,9 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
     at the current numerator (the design's own at the first pass), with the peak,
     waterbed and low-band cones inner approximations, so every pass is feasible for
     the exact constraints; passes stop when the exact objective improves by less than
-    ``PASS_TOLERANCE`` or after ``MAX_PASSES``.
+    ``PASS_TOLERANCE`` or after ``MAX_PASSES``. Each pass keeps the mismatch bound between
+    the main grid's points too, on :func:`design.grids.check_grid`, by constraint
+    generation (:func:`_solve_generated`).
 
     Returns
     -------
