@@ -416,10 +416,10 @@ def _solve_generated(pb0: RdobDesignProblem, point: tuple[np.ndarray, np.ndarray
     and the problem with those points (for the next passes)."""
     res = _solve(pb0.linearised_at(*point), limits, settings)
     for _ in range(GENERATION_ROUNDS):
-        new = np.setdiff1d(off.f[off.to_add(pb0, res.coefficients)], pb0.f_extra)
-        if not new.size:
+        idx = off.to_add(pb0, res.coefficients)
+        idx = idx[~np.isin(off.f[idx], pb0.f_extra)]  # the points not imposed yet
+        if not idx.size:
             break
-        idx = np.searchsorted(off.f, new)
         pb0 = replace(pb0, f_extra=np.concatenate([pb0.f_extra, off.f[idx]]),
                       h_bound_extra=np.concatenate([pb0.h_bound_extra, off.bound[idx]]))
         res = _solve(pb0.linearised_at(*point), limits, settings)
