@@ -194,6 +194,24 @@ class RedesignData:
         """``design`` on the nominal plant, on ``f`` (default the design grid)."""
         return LoopResponses(design, self.pv, self.pm if design.dual_stage else None, self.f if f is None else f)
 
+    @functools.cached_property
+    def check_f(self) -> np.ndarray:
+        """The check grid of the design grid (:func:`design.grids.check_grid`) [Hz]."""
+        return check_grid(self.f, self.pv.dt)
+
+    @functools.cached_property
+    def _check_responses(self) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """The plant set's ``(P_v, P_m)`` on :attr:`check_f`, once for every design."""
+        return [(freqresp(a, self.check_f), None if b is None else freqresp(b, self.check_f)) for a, b in self.plants]
+
+    def on_check_grid(self, design: DualStageDesign) -> list[LoopResponses]:
+        """``design`` on every plant of the set, on :attr:`check_f`: where the limits the
+        problems impose at the design grid's points are checked between them too."""
+        on = self.nominal(design, self.check_f)
+        dual = design.dual_stage
+        return [on.for_plant(pv, pm if dual else None, (ra, rb if dual else None))
+                for (pv, pm), (ra, rb) in zip(self.plants, self._check_responses)]
+
 
 def backed_off(limits: QLimits) -> QLimits:
     """The limits solved a hair inside their values (``BACK_OFF_DB``, ``BACK_OFF_REL``)."""
@@ -382,11 +400,9 @@ class _OffGrid:
 
     @classmethod
     def of(cls, data: RedesignData, design: DualStageDesign, loop: Loop, pb: RdobDesignProblem) -> _OffGrid:
-        f = check_grid(data.f, design.dt)
-        f = f[~np.isin(f, pb.f_hz)]
-        on = data.nominal(design, f)
-        plants = [on.for_plant(pv, pm if design.dual_stage else None) for pv, pm in data.plants]
-        return cls(f, numerator_bound(design, loop, plants, data.gamma_for(loop)))
+        off = ~np.isin(data.check_f, pb.f_hz)
+        bound = numerator_bound(design, loop, data.on_check_grid(design), data.gamma_for(loop))
+        return cls(data.check_f[off], bound[off])
 
     def to_add(self, pb: RdobDesignProblem, c: np.ndarray) -> np.ndarray:
         """Indices of the points to impose the bound at: none while ``c``'s numerator keeps

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualservo.design.dualstage import DualStageDesign
-from dualservo.design.grids import check_grid, midway_grid, variance_grid
+from dualservo.design.grids import midway_grid, variance_grid
 from dualservo.design.lti import db
 from dualservo.design.margins import Margins
 from dualservo.design.passes import RedesignData, RedesignSettings, resolved_peak
@@ -99,9 +99,9 @@ def frequency_checks(data: RedesignData, settings: RedesignSettings, design: Dua
     f_mid = midway_grid(dt, period)
     s_mid = data.nominal(design, f_mid).sensitivity()
     b_mid = data.nominal(baseline, f_mid).sensitivity()
-    f = check_grid(data.f, dt)
+    f = data.check_f
     nom = data.nominal(design, f)
-    plants = [nom.for_plant(pv, pm if design.dual_stage else None) for pv, pm in data.plants]
+    plants = data.on_check_grid(design)
     peak = max(float(db(resolved_peak(design, x).peak)) for x in plants)
     out = {"waterbed_amplification_db": float(np.max(db(s_mid) - db(b_mid))), "peak_sensitivity_db": peak}
     loops = [loop for loop in settings.loops if design.dob(loop) is not None]
