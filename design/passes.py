@@ -404,6 +404,18 @@ class _OffGrid:
         bound = numerator_bound(design, loop, data.on_check_grid(design), data.gamma_for(loop))
         return cls(data.check_f[off], bound[off])
 
+    def seeds(self, pb: RdobDesignProblem) -> np.ndarray:
+        """Indices of the points to impose the bound at before any solve: those farther than
+        ``SEED_GAP / (n T)`` from the main grid's nearest point (``n`` the numerator's
+        cosine terms, ``T`` the sample period), in a gap wide enough for it to swing, where
+        the bound bites or nearly (below ``1 / (1 - GENERATION_MARGIN)``: the box ``h <= 1``
+        imposed there keeps it)."""
+        grid = np.sort(pb.f_hz)
+        i = np.clip(np.searchsorted(grid, self.f), 1, grid.size - 1)
+        gap = np.minimum(np.abs(self.f - grid[i - 1]), np.abs(grid[i] - self.f))
+        wide = gap > SEED_GAP / (pb.n_taps * pb.dt)
+        return np.flatnonzero(wide & (self.bound < 1 / (1 - GENERATION_MARGIN)))
+
     def to_add(self, pb: RdobDesignProblem, c: np.ndarray) -> np.ndarray:
         """Indices of the points to impose the bound at: none while ``c``'s numerator keeps
         within the bound as stated (the solved one relaxed by its back-off) everywhere;
@@ -422,6 +434,13 @@ class _OffGrid:
 # again, at most GENERATION_ROUNDS times.
 GENERATION_ROUNDS = 4
 GENERATION_MARGIN = 0.05
+# The points seeded before the first solve (:meth:`_OffGrid.seeds`): those farther than
+# SEED_GAP / (n T) from the main grid where the bound bites. By Bernstein's inequality a
+# numerator of n cosine terms with |h| <= 1 moves by at most 2 pi SEED_GAP = 0.39 over
+# that distance; redesign_joint's PZT numerator (n = 200) broke the bound in a 67 Hz gap
+# of its grid (4007-4074 Hz), against SEED_GAP / (n T) = 8.2 Hz. Seeding them saves a
+# solve of that 401-tap pass; the generation still catches any other point.
+SEED_GAP = 1 / 16
 
 
 def _solve_generated(pb0: RdobDesignProblem, point: tuple[np.ndarray, np.ndarray, np.ndarray], limits: QLimits,
@@ -454,7 +473,8 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
     the exact constraints; passes stop when the exact objective improves by less than
     ``PASS_TOLERANCE`` or after ``MAX_PASSES``. Each pass keeps the mismatch bound between
     the main grid's points too, on :func:`design.grids.check_grid`, by constraint
-    generation (:func:`_solve_generated`).
+    generation (:func:`_solve_generated`), seeded with the points in the grid's wide gaps
+    where the bound bites (:meth:`_OffGrid.seeds`).
 
     Returns
     -------
@@ -483,6 +503,8 @@ def convex_redesign(data: RedesignData, settings: RedesignSettings, start: DualS
                 limits = replace(limits, waterbed_budget=(i + 1, len(settings.loops)))
             pb0 = loop_problem(data, settings, design, loop, reference=start)
             off = _OffGrid.of(data, design, loop, pb0)
+            seeds = off.seeds(pb0)
+            pb0 = replace(pb0, f_extra=off.f[seeds], h_bound_extra=off.bound[seeds])
             point = _numerator_values(pb0, design, loop)
             began = evaluate_h(pb0, *point, exact=True)
             approx = None

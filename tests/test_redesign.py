@@ -210,6 +210,23 @@ def test_points_off_the_grid_get_the_mismatch_bound_by_constraint_generation(sma
     assert res.objective >= free.objective * (1 - 1e-9)  # a tighter problem
 
 
+def test_points_in_the_grids_wide_gaps_where_the_bound_bites_are_seeded(small_problem):
+    # _OffGrid.seeds: the points imposed before the first solve are those farther than
+    # SEED_GAP / (n T) from the main grid where the bound is below 1 / (1 - margin).
+    from dualservo.design.passes import GENERATION_MARGIN, SEED_GAP, _OffGrid
+
+    pb = replace(small_problem, n_taps=64)  # a numerator long enough to swing in the grid's gaps
+    near = SEED_GAP / (pb.n_taps * pb.dt)
+    grid = np.sort(pb.f_hz)
+    mid, half = (grid[:-1] + grid[1:]) / 2, np.diff(grid) / 2
+    wide, narrow = mid[half > 2 * near][:6], grid[:-1][half > 2 * near][:6] + near / 2
+    assert wide.size == 6
+    f = np.concatenate([wide, wide + near / 4, narrow])
+    tight = 1 / (1 - GENERATION_MARGIN) - 1e-9
+    bound = np.concatenate([np.full(6, tight), np.full(6, tight + 2e-9), np.full(6, 0.1)])
+    assert list(_OffGrid(f, bound).seeds(pb)) == list(range(6))
+
+
 def test_h2_limit_of_the_vcm_alone_matches_the_independent_figure():
     # Issue 4: "an independent computation for the report's VCM alone, without input
     # delay, gives about 6.6 %TP" (modal numerators k_g, as the benchmark writes them).
