@@ -113,6 +113,7 @@ def frequency_checks(data: RedesignData, settings: RedesignSettings, design: Dua
                                                  / np.abs(1 - base.sensitivity()[sel])))
     return out
 
+
 def bode_integral(data: RedesignData, design: DualStageDesign, baseline: DualStageDesign,
                   bands_hz: Sequence[float], *, period: int) -> dict:
     """Bode's sensitivity integral ``(1/pi) int_0^pi ln|S| dw`` on the nominal plant (0
